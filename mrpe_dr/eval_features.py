@@ -1,0 +1,275 @@
+"""Feature quality of a trained extractor: is ``G_q`` usable? (a diagnostic beside ``eval``).
+
+    python -m mrpe_dr.eval_features --checkpoint runs/demo/train/last.pt --dataset data/demo \
+        [--split test] [--scene-ids 1] [--out DIR]
+
+Pose metrics say *whether* the poses are right; this says whether the geometric feature they are
+computed from is. Every ground-truth instance of the split (``visib_fract >= --min-visib``) is
+cropped around its ground-truth ``bbox_visib`` exactly like ``eval`` with ground-truth boxes (no
+jitter), run through the extractor, and compared with the ground truth rendered by
+:class:`~mrpe_dr.render.FeatureRenderer` at the 64x64 crop intrinsics:
+
+* ``coord_err_mm``: the median over the instance's visible pixels (ground-truth modal mask) of the
+  Euclidean distance, in mm in the object frame, between the coordinates decoded from ``G_q``
+  (:func:`~mrpe_dr.geometry.encoding.decode_positional_encoding_image` for PE, as is for xyz)
+  and the true ones. For a symmetric object the true coordinates are only defined up to the
+  symmetry: the value is the minimum over the symmetry transforms ``x -> R_s x + t_s`` (BOP
+  ``get_symmetry_transformations``, continuous ones discretised) of the medians against
+  ``R_s^T (x - t_s)``, the coordinates of the same pixels under the equivalent pose;
+* ``coord_err_rel``: ``coord_err_mm`` over the object diameter, in %;
+* ``pix_within_10pct``: the fraction of visible pixels within 0.1 diameter (same symmetry rule);
+  for PE, surface points at exactly ``+-1`` along the largest bbox axis are ambiguous
+  (``gamma(-1) = gamma(1)``) and decode to either end, which counts as an error here;
+* ``pe_l1`` (PE models): the masked L1 of ``G_q`` against ``gamma_N(x)`` per frequency
+  ``2^0..2^(N-1)``, beside ``pe_l1_zero``, that of predicting 0 (the scale of "nothing learnt");
+* ``iou_visib`` / ``iou_amodal``: IoU of the predicted masks (> 0.5) with the ground truth.
+
+Per-object values are means over the object's instances; ``all`` is the mean over objects.
+Writes ``features.json`` and ``features.png`` (rows: crop, true coordinates, predicted
+coordinates, error map up to 0.1 d — white is >= 0.1 d) into ``--out`` (default: beside the
+checkpoint, ``features_<split>``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import torch
+
+__all__ = ["coord_errors", "mask_iou", "evaluate_features", "main"]
+
+
+def coord_errors(pred: torch.Tensor, gt: torch.Tensor, mask: torch.Tensor,
+                 sym_R: torch.Tensor | None = None, sym_t: torch.Tensor | None = None):
+    """Per-pixel coordinate errors under the best symmetry transform of each instance.
+
+    Args:
+        pred, gt: (B, 3, H, W) metric object coordinates (same unit as ``sym_t``).
+        mask: (B, 1, H, W) pixels to compare (bool or {0, 1}).
+        sym_R: (B, S, 3, 3), sym_t (B, S, 3): the symmetry transforms ``x -> R_s x + t_s``
+            (identity included); None: identity only.
+    Returns:
+        ``(err (B, H, W), best (B,))``: the distances ``|pred - R_s^T (gt - t_s)|`` for the
+        transform ``s`` with the smallest median over the mask, and that ``s``. Pixels outside
+        the mask are 0; an instance with an empty mask has all-zero errors.
+    """
+    B = pred.shape[0]
+    if sym_R is None:
+        sym_R = torch.eye(3, dtype=pred.dtype).expand(B, 1, 3, 3)
+    if sym_t is None:
+        sym_t = torch.zeros(sym_R.shape[:-1], dtype=pred.dtype)
+    m = mask[:, 0] > 0.5
+    p = pred.flatten(2).transpose(1, 2)  # (B, HW, 3)
+    g = gt.flatten(2).transpose(1, 2)
+    # R_s^T (g - t_s) for each s: (B, S, HW, 3)
+    gs = torch.einsum("bsji,bsnj->bsni", sym_R.to(pred), g[:, None] - sym_t.to(pred)[:, :, None])
+    d = (p[:, None] - gs).norm(dim=-1)  # (B, S, HW)
+    best = torch.zeros(B, dtype=torch.long)
+    out = torch.zeros(B, *pred.shape[2:], dtype=pred.dtype)
+    for b in range(B):
+        mb = m[b].flatten()
+        if not bool(mb.any()):
+            continue
+        med = d[b][:, mb].median(dim=1).values  # (S,)
+        best[b] = int(torch.argmin(med))
+        out[b] = (d[b, best[b]] * mb).view(pred.shape[2:])
+    return out, best
+
+
+def mask_iou(pred: torch.Tensor, gt: torch.Tensor) -> torch.Tensor:
+    """IoU of ``pred > 0.5`` and ``gt > 0.5``: (B, 1, H, W) x2 -> (B,); 1 where both are empty."""
+    p, g = pred > 0.5, gt > 0.5
+    inter = (p & g).flatten(1).sum(1).double()
+    union = (p | g).flatten(1).sum(1).double()
+    return torch.where(union > 0, inter / union.clamp_min(1), torch.ones_like(union))
+
+
+def _coords_rgb(c: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """(3, H, W) normalised coords in [-1, 1] -> (H, W, 3) uint8, black outside ``mask``."""
+    img = np.clip((c.transpose(1, 2, 0) + 1) * 127.5, 0, 255).astype(np.uint8)
+    img[~mask] = 0
+    return img
+
+
+def evaluate_features(checkpoint, dataset, split: str = "test", scene_ids=None,
+                      min_visib: float = 0.1, batch: int = 16, max_items: int = 0,
+                      n_pictures: int = 2, progress: bool = True) -> tuple[dict, np.ndarray | None]:
+    """The feature report of ``checkpoint`` on ``dataset/split`` (see the module docstring).
+
+    Returns ``(report dict, picture (H, W, 3) uint8 or None)``.
+    """
+    import cv2
+
+    from .checkpoint import build_model, check_objects, load_checkpoint
+    from .data import bop
+    from .data.dataset import QueryCropDataset, collate
+    from .geometry.encoding import decode_positional_encoding_image, normalization_params
+    from .model.mrpe import encode_geometry
+    from .render import FeatureRenderer
+    from .train import load_meshes, symmetry_tensors
+    from .viz import contact_sheet, put_label
+
+    ck = load_checkpoint(checkpoint)
+    obj_ids = [int(o) for o in ck["obj_ids"]]
+    infos = bop.load_models_info(bop.models_info_path(dataset))
+    known = [o for o in obj_ids if o in infos]
+    check_objects(ck, known, f"dataset {dataset}")
+    model = build_model(ck)
+    model.eval()
+    ecfg = model.cfg.extractor
+    ds = QueryCropDataset(dataset, split, obj_ids, input_size=ecfg.input_size,
+                          min_visib_fract=min_visib, train=False)
+    if scene_ids:
+        ds.items = [it for it in ds.items if it["scene_id"] in set(int(s) for s in scene_ids)]
+        if not ds.items:
+            raise bop.BopError(f"{bop.split_dir(dataset, split)}: no instance in scenes {list(scene_ids)}")
+    idx = list(range(len(ds)))
+    if max_items and len(idx) > max_items:
+        idx = sorted(np.random.default_rng(0).choice(len(idx), max_items, replace=False).tolist())
+    meshes = load_meshes(dataset, obj_ids)
+    renderer = FeatureRenderer(meshes)
+    norm = {o: normalization_params(np.asarray(meshes[o].vertices)) for o in obj_ids}
+    sym_R, sym_t = symmetry_tensors(infos, obj_ids)
+    per: dict[int, dict[str, list]] = {o: {} for o in obj_ids}
+    pics: dict[int, list] = {o: [] for o in obj_ids}
+    N = ecfg.n_freqs
+    it = range(0, len(idx), batch)
+    if progress:
+        from tqdm import tqdm
+        it = tqdm(it, desc=f"features {split}", unit="batch", file=sys.stderr)
+    for start in it:
+        b = collate([ds[i] for i in idx[start:start + batch]])
+        gt = renderer.render(b["obj_id"], b["R"], b["t"], b["K"], 64, 64)
+        with torch.no_grad():
+            ext = model.extractor(b["image"], b["obj_index"])
+        modal = b["mask_visib"] * gt["mask"]
+        G = ext["G"]
+        pred_n = G if ecfg.feature == "xyz" else decode_positional_encoding_image(G, N)
+        oi = b["obj_index"]
+        c = torch.stack([torch.as_tensor(norm[int(o)][0]) for o in b["obj_id"]]).float()
+        s = torch.tensor([float(norm[int(o)][1]) for o in b["obj_id"]])
+        to_m = lambda x: x * s[:, None, None, None] + c[:, :, None, None]  # noqa: E731
+        err, _ = coord_errors(to_m(pred_n), to_m(gt["coords"]), modal, sym_R[oi], sym_t[oi])
+        diam = torch.tensor([infos[int(o)]["diameter"] / 1000.0 for o in b["obj_id"]])
+        iou_v = mask_iou(ext["mask_visib"], modal)
+        iou_a = mask_iou(ext["mask"], gt["mask"])
+        if ecfg.feature == "pe":
+            G_gt = encode_geometry(gt["coords"], gt["mask"], "pe", N)
+        for k in range(len(b["obj_id"])):
+            o = int(b["obj_id"][k])
+            mk = modal[k, 0] > 0.5
+            if not bool(mk.any()):
+                continue
+            e = err[k][mk]
+            r = per[o]
+            r.setdefault("coord_err_mm", []).append(float(e.median()) * 1000.0)
+            r.setdefault("coord_err_rel", []).append(100.0 * float(e.median() / diam[k]))
+            r.setdefault("pix_within_10pct", []).append(100.0 * float((e < 0.1 * diam[k]).double().mean()))
+            r.setdefault("iou_visib", []).append(100.0 * float(iou_v[k]))
+            r.setdefault("iou_amodal", []).append(100.0 * float(iou_a[k]))
+            if ecfg.feature == "pe":
+                l1 = (G[k] - G_gt[k]).abs()[:, mk].mean(1).view(N, 6).mean(1)
+                l0 = G_gt[k].abs()[:, mk].mean(1).view(N, 6).mean(1)
+                r.setdefault("pe_l1", []).append(l1.tolist())
+                r.setdefault("pe_l1_zero", []).append(l0.tolist())
+            if len(pics[o]) < n_pictures:
+                img = (b["image"][k].permute(1, 2, 0).numpy() * 255).astype(np.uint8)
+                img = cv2.resize(img, (64, 64), interpolation=cv2.INTER_AREA)
+                mnp = mk.numpy()
+                em = np.clip(err[k].numpy() / (0.1 * float(diam[k])), 0, 1)
+                heat = cv2.applyColorMap((em * 255).astype(np.uint8), cv2.COLORMAP_INFERNO)[..., ::-1].copy()
+                heat[em >= 1] = 255
+                heat[~mnp] = 0
+                tiles = [img, _coords_rgb(gt["coords"][k].numpy(), mnp),
+                         _coords_rgb(pred_n[k].numpy(), mnp), heat]
+                up = [cv2.resize(t, (128, 128), interpolation=cv2.INTER_NEAREST) for t in tiles]
+                put_label(up[0], f"obj {o}")
+                put_label(up[3], f"{r['coord_err_mm'][-1]:.1f} mm")
+                pics[o].append(np.concatenate(up, axis=1))
+
+    def agg(rows: dict) -> dict:
+        out = {"n": len(rows.get("coord_err_mm", []))}
+        for key, v in rows.items():
+            a = np.asarray(v, dtype=np.float64)
+            out[key] = np.round(a.mean(axis=0), 4).tolist() if a.ndim > 1 else round(float(a.mean()), 3)
+        return out
+
+    per_obj = {str(o): agg(per[o]) for o in obj_ids if per[o]}
+    keys = ["coord_err_mm", "coord_err_rel", "pix_within_10pct", "iou_visib", "iou_amodal"]
+    if ecfg.feature == "pe":
+        keys += ["pe_l1", "pe_l1_zero"]
+    allv = {}
+    for key in keys:
+        vals = [np.asarray(per_obj[o][key]) for o in per_obj]
+        allv[key] = np.round(np.mean(vals, axis=0), 4).tolist() if vals[0].ndim else round(float(np.mean(vals)), 3)
+    allv["n"] = sum(per_obj[o]["n"] for o in per_obj)
+    report = {"checkpoint": str(checkpoint), "step": int(ck.get("step", -1)), "dataset": str(dataset),
+              "split": split, "scene_ids": list(scene_ids) if scene_ids else None,
+              "feature": ecfg.feature, "n_freqs": N, "all": allv, "per_object": per_obj}
+    tiles = [t for o in obj_ids for t in pics[o]]
+    picture = contact_sheet(tiles, cols=2) if tiles else None
+    return report, picture
+
+
+def format_report(rep: dict) -> str:
+    """A markdown table of the report."""
+    lines = [f"feature quality: {rep['checkpoint']} (step {rep['step']}), {rep['dataset']} / "
+             f"{rep['split']}{' scenes ' + str(rep['scene_ids']) if rep['scene_ids'] else ''}, "
+             f"feature {rep['feature']}", "",
+             "| object | n | coord err (mm) | coord err (% d) | px within 0.1 d (%) | IoU modal | IoU amodal |",
+             "|---|---|---|---|---|---|---|"]
+    rows = list(rep["per_object"].items()) + [("all", rep["all"])]
+    for o, r in rows:
+        lines.append(f"| {o} | {r['n']} | {r['coord_err_mm']:.1f} | {r['coord_err_rel']:.1f} | "
+                     f"{r['pix_within_10pct']:.1f} | {r['iou_visib']:.1f} | {r['iou_amodal']:.1f} |")
+    if "pe_l1" in rep["all"]:
+        lines += ["", "PE L1 per frequency 2^0..: " + " / ".join(f"{x:.3f}" for x in rep["all"]["pe_l1"])
+                  + "  (predicting 0: " + " / ".join(f"{x:.3f}" for x in rep["all"]["pe_l1_zero"]) + ")"]
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(
+        prog="python -m mrpe_dr.eval_features", formatter_class=argparse.RawDescriptionHelpFormatter,
+        description="Feature quality of a checkpoint's extractor (coordinate error in mm, mask IoU, "
+                    "PE error per frequency) on a BOP split with ground truth.",
+        epilog=__doc__.split("\n\n", 2)[2])
+    p.add_argument("--checkpoint", required=True, help="training checkpoint (last.pt)")
+    p.add_argument("--dataset", required=True, help="BOP dataset folder")
+    p.add_argument("--split", default="test", help="split with ground truth (default test)")
+    p.add_argument("--scene-ids", type=int, nargs="*", default=None, help="only these scenes")
+    p.add_argument("--min-visib", type=float, default=0.1, help="skip less visible instances")
+    p.add_argument("--max-items", type=int, default=0, help="sample at most this many instances (0: all)")
+    p.add_argument("--batch", type=int, default=16)
+    p.add_argument("--out", default=None, help="output folder (default <checkpoint dir>/features_<split>)")
+    a = p.parse_args(argv)
+    from .checkpoint import CheckpointError
+    from .data.bop import BopError
+    from .fsio import atomic_write_text
+    from .viz import save_png
+
+    try:
+        rep, pic = evaluate_features(a.checkpoint, a.dataset, a.split, a.scene_ids, a.min_visib,
+                                     a.batch, a.max_items)
+    except (CheckpointError, BopError, FileNotFoundError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    out = Path(a.out) if a.out else Path(a.checkpoint).parent / f"features_{a.split}"
+    out.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(out / "features.json", json.dumps(rep, indent=1))
+    text = format_report(rep)
+    atomic_write_text(out / "features.md", text + "\n")
+    if pic is not None:
+        save_png(out / "features.png", pic)
+    print(text)
+    print(f"\nwrote {out / 'features.json'}, {out / 'features.md'}"
+          + (f", {out / 'features.png'}" if pic is not None else ""))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,115 @@
+"""Feature-quality report (``mrpe_dr.eval_features``): the symmetric coordinate error and the IoU on
+hand-worked cases, and end to end on the tiny dataset, with an extractor that reads the true
+coordinates off the image (the tiny dataset colours object pixels by them) and with the untrained
+checkpoint."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import mrpe_dr  # noqa: F401
+
+import numpy as np
+import pytest
+import torch
+import torch.nn.functional as F
+
+from mrpe_dr import checkpoint as ckpt_mod
+from mrpe_dr import eval_features as ef
+from mrpe_dr.geometry.encoding import positional_encoding_image
+
+
+def _rz(a):
+    c, s = math.cos(a), math.sin(a)
+    return torch.tensor([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]], dtype=torch.float64)
+
+
+def test_coord_errors_offset_and_symmetry():
+    g = torch.Generator().manual_seed(0)
+    gt = torch.rand(2, 3, 8, 8, generator=g, dtype=torch.float64) - 0.5
+    mask = torch.ones(2, 1, 8, 8)
+    mask[1, :, :4] = 0
+    off = torch.tensor([0.003, -0.004, 0.0], dtype=torch.float64)[None, :, None, None]
+    err, best = ef.coord_errors(gt + off, gt, mask)
+    assert torch.allclose(err[0], torch.full((8, 8), 0.005, dtype=torch.float64))
+    assert (err[1, :4] == 0).all() and torch.allclose(err[1, 4:], torch.tensor(0.005, dtype=torch.float64))
+    assert (best == 0).all()
+    # the prediction is the coordinate image of the pose rotated by the symmetry (180 deg about z,
+    # with an offset t_s): x' = R_s^T (x - t_s)
+    Rs, ts = _rz(math.pi), torch.tensor([0.01, 0.0, 0.02], dtype=torch.float64)
+    pred = torch.einsum("ji,bjhw->bihw", Rs, gt - ts[None, :, None, None])
+    plain, _ = ef.coord_errors(pred, gt, mask)
+    assert plain[0].median() > 0.05
+    sym_R = torch.stack([torch.eye(3, dtype=torch.float64), Rs])[None].expand(2, 2, 3, 3)
+    sym_t = torch.stack([torch.zeros(3, dtype=torch.float64), ts])[None].expand(2, 2, 3)
+    err, best = ef.coord_errors(pred, gt, mask, sym_R, sym_t)
+    assert err.abs().max() < 1e-12 and (best == 1).all()
+    # an empty mask gives zeros, not NaN
+    err, _ = ef.coord_errors(pred, gt, torch.zeros_like(mask), sym_R, sym_t)
+    assert (err == 0).all()
+
+
+def test_mask_iou():
+    a = torch.zeros(3, 1, 10, 10)
+    b = torch.zeros(3, 1, 10, 10)
+    a[0, :, :5], b[0, :, :, :5] = 1, 1           # 25 / 75
+    a[1, :, 2:4, 2:4], b[1, :, 2:4, 2:4] = 0.9, 0.6  # identical after the threshold
+    iou = ef.mask_iou(a, b)
+    assert iou[0].item() == pytest.approx(25 / 75)
+    assert iou[1].item() == 1.0 and iou[2].item() == 1.0  # both empty
+
+
+class _CoordsFromImage(torch.nn.Module):
+    """An 'extractor' that knows the answer: the tiny dataset's object pixels are coloured
+    (x_n + 1) / 2."""
+
+    def __init__(self, n_freqs):
+        super().__init__()
+        self.n_freqs = n_freqs
+
+    def forward(self, image, obj_index):
+        x = F.interpolate(image, size=(64, 64), mode="area") * 2 - 1
+        m = torch.ones_like(x[:, :1])
+        G = positional_encoding_image(x, m, self.n_freqs)
+        return {"G": G, "E": torch.zeros_like(G), "mask_visib": m, "mask": m}
+
+
+def test_perfect_features_score_millimetres(tiny_ds, tiny_ckpt, monkeypatch):
+    real = ckpt_mod.build_model
+
+    def patched(ck, device="cpu"):
+        model = real(ck, device)
+        model.extractor = _CoordsFromImage(model.cfg.extractor.n_freqs)
+        return model
+
+    monkeypatch.setattr(ckpt_mod, "build_model", patched)
+    rep, pic = ef.evaluate_features(tiny_ckpt, tiny_ds["root"], progress=False)
+    assert set(rep["per_object"]) == {"1", "2"}
+    for o, r in rep["per_object"].items():
+        # uint8 colours and the crop's resampling: about a millimetre at the median. Not every
+        # pixel is within 0.1 d: the objects are ~25 px wide, so the rim (blended with the
+        # background noise by the resampling) is a large share, and the cylinder's caps lie at
+        # z_n = +-1 where gamma(-1) = gamma(1) decodes to either end
+        assert r["coord_err_mm"] < 1.5, (o, r)
+        assert r["pix_within_10pct"] > 55.0, (o, r)
+        assert r["pe_l1"][0] < 0.05 < r["pe_l1_zero"][0]
+    assert rep["all"]["n"] == 8
+    assert pic is not None and pic.dtype == np.uint8 and pic.shape[1] > 500
+
+
+def test_untrained_checkpoint_end_to_end(tiny_ds, tiny_ckpt, tmp_path, capsys):
+    out = tmp_path / "feat"
+    assert ef.main(["--checkpoint", str(tiny_ckpt), "--dataset", tiny_ds["root"],
+                    "--scene-ids", "1", "--out", str(out)]) == 0
+    rep = json.loads((out / "features.json").read_text())
+    assert rep["scene_ids"] == [1] and rep["all"]["n"] == 5  # scene 1: 5 instances
+    # an untrained extractor: errors of the order of the object size, not millimetres
+    assert rep["all"]["coord_err_rel"] > 10.0
+    assert len(rep["all"]["pe_l1"]) == 3
+    assert (out / "features.png").exists() and (out / "features.md").exists()
+    assert "coord err (mm)" in capsys.readouterr().out
+    # a scene that does not exist: a clear error, exit 2
+    assert ef.main(["--checkpoint", str(tiny_ckpt), "--dataset", tiny_ds["root"],
+                    "--scene-ids", "7", "--out", str(out)]) == 2
+    assert "no instance in scenes [7]" in capsys.readouterr().err
