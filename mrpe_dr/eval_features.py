@@ -11,7 +11,7 @@ jitter), run through the extractor, and compared with the ground truth rendered 
 
 * ``coord_err_mm``: the median over the instance's visible pixels (ground-truth modal mask) of the
   Euclidean distance, in mm in the object frame, between the coordinates decoded from ``G_q``
-  (:func:`~mrpe_dr.geometry.encoding.decode_positional_encoding_image` for PE, as is for xyz)
+  (:func:`~mrpe_dr.model.decode_geometry`: phase unwrapping for PE, as is for xyz)
   and the true ones. For a symmetric object the true coordinates are only defined up to the
   symmetry: the value is the minimum over the symmetry transforms ``x -> R_s x + t_s`` (BOP
   ``get_symmetry_transformations``, continuous ones discretised) of the medians against
@@ -20,7 +20,7 @@ jitter), run through the extractor, and compared with the ground truth rendered 
 * ``pix_within_10pct``: the fraction of visible pixels within 0.1 diameter (same symmetry rule);
   for PE, surface points at exactly ``+-1`` along the largest bbox axis are ambiguous
   (``gamma(-1) = gamma(1)``) and decode to either end, which counts as an error here;
-* ``pe_l1`` (PE models): the masked L1 of ``G_q`` against ``gamma_N(x)`` per frequency
+* ``pe_l1`` (PE models, 'pe' and 'pe_ray'): the masked L1 of ``G_q`` against ``gamma_N(x)`` per frequency
   ``2^0..2^(N-1)``, beside ``pe_l1_zero``, that of predicting 0 (the scale of "nothing learnt");
 * ``iou_visib`` / ``iou_amodal``: IoU of the predicted masks (> 0.5) with the ground truth.
 
@@ -107,8 +107,9 @@ def evaluate_features(checkpoint, dataset, split: str = "test", scene_ids=None,
     from .checkpoint import build_model, check_objects, load_checkpoint
     from .data import bop
     from .data.dataset import QueryCropDataset, collate
-    from .geometry.encoding import decode_positional_encoding_image, normalization_params
-    from .model.mrpe import encode_geometry
+    from .geometry.camera import object_ray_directions
+    from .geometry.encoding import normalization_params
+    from .model.mrpe import decode_geometry, encode_geometry, needs_rays
     from .render import FeatureRenderer
     from .train import load_meshes, symmetry_tensors
     from .viz import contact_sheet, put_label
@@ -137,6 +138,7 @@ def evaluate_features(checkpoint, dataset, split: str = "test", scene_ids=None,
     per: dict[int, dict[str, list]] = {o: {} for o in obj_ids}
     pics: dict[int, list] = {o: [] for o in obj_ids}
     N = ecfg.n_freqs
+    is_pe = ecfg.feature.startswith("pe")
     it = range(0, len(idx), batch)
     if progress:
         from tqdm import tqdm
@@ -148,7 +150,7 @@ def evaluate_features(checkpoint, dataset, split: str = "test", scene_ids=None,
             ext = model.extractor(b["image"], b["obj_index"])
         modal = b["mask_visib"] * gt["mask"]
         G = ext["G"]
-        pred_n = G if ecfg.feature == "xyz" else decode_positional_encoding_image(G, N)
+        pred_n = decode_geometry(G, ecfg.feature, N)
         oi = b["obj_index"]
         c = torch.stack([torch.as_tensor(norm[int(o)][0]) for o in b["obj_id"]]).float()
         s = torch.tensor([float(norm[int(o)][1]) for o in b["obj_id"]])
@@ -157,8 +159,9 @@ def evaluate_features(checkpoint, dataset, split: str = "test", scene_ids=None,
         diam = torch.tensor([infos[int(o)]["diameter"] / 1000.0 for o in b["obj_id"]])
         iou_v = mask_iou(ext["mask_visib"], modal)
         iou_a = mask_iou(ext["mask"], gt["mask"])
-        if ecfg.feature == "pe":
-            G_gt = encode_geometry(gt["coords"], gt["mask"], "pe", N)
+        if is_pe:
+            rays = object_ray_directions(b["R"], b["K"], 64, 64) if needs_rays(ecfg.feature) else None
+            G_gt = encode_geometry(gt["coords"], gt["mask"], ecfg.feature, N, rays)
         for k in range(len(b["obj_id"])):
             o = int(b["obj_id"][k])
             mk = modal[k, 0] > 0.5
@@ -171,9 +174,9 @@ def evaluate_features(checkpoint, dataset, split: str = "test", scene_ids=None,
             r.setdefault("pix_within_10pct", []).append(100.0 * float((e < 0.1 * diam[k]).double().mean()))
             r.setdefault("iou_visib", []).append(100.0 * float(iou_v[k]))
             r.setdefault("iou_amodal", []).append(100.0 * float(iou_a[k]))
-            if ecfg.feature == "pe":
-                l1 = (G[k] - G_gt[k]).abs()[:, mk].mean(1).view(N, 6).mean(1)
-                l0 = G_gt[k].abs()[:, mk].mean(1).view(N, 6).mean(1)
+            if is_pe:
+                l1 = (G[k] - G_gt[k]).abs()[:, mk].mean(1).view(N, -1).mean(1)
+                l0 = G_gt[k].abs()[:, mk].mean(1).view(N, -1).mean(1)
                 r.setdefault("pe_l1", []).append(l1.tolist())
                 r.setdefault("pe_l1_zero", []).append(l0.tolist())
             if len(pics[o]) < n_pictures:
@@ -200,7 +203,7 @@ def evaluate_features(checkpoint, dataset, split: str = "test", scene_ids=None,
 
     per_obj = {str(o): agg(per[o]) for o in obj_ids if per[o]}
     keys = ["coord_err_mm", "coord_err_rel", "pix_within_10pct", "iou_visib", "iou_amodal"]
-    if ecfg.feature == "pe":
+    if is_pe:
         keys += ["pe_l1", "pe_l1_zero"]
     allv = {}
     for key in keys:

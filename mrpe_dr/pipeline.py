@@ -28,8 +28,8 @@ What :meth:`PoseEstimator.estimate` does (DESIGN.md, method points 1-6):
    its render is called. With ``method='pnp'``: ``crop``, ``extractor``, ``pnp``.
 
 ``method='pnp'`` is the coordinate-regression baseline the paper argues against: the extractor's
-``G_q`` is decoded into normalised object coordinates (:func:`decode_positional_encoding_image`
-for ``feature='pe'``; for ``feature='xyz'`` ``G_q`` *is* the coordinates), de-normalised with the
+``G_q`` is decoded into normalised object coordinates (:func:`mrpe_dr.model.decode_geometry`:
+phase unwrapping for the PE types, the first three channels for the xyz types), de-normalised with the
 object's ``(center, scale)`` (``renderer.norm_params``: bbox centre and half the largest extent of
 the mesh the renderer uses), and the pixels whose predicted modal mask exceeds 0.5 give 2D-3D
 correspondences: 2D = the pixel centre ``(u + 0.5, v + 0.5)`` of the 64x64 crop in the plane of
@@ -56,7 +56,8 @@ import numpy as np
 import torch
 
 from .geometry.camera import crop_box_from_bbox, crop_image, crop_intrinsics
-from .geometry.encoding import decode_positional_encoding_image, normalization_params
+from .geometry.encoding import normalization_params
+from .model.mrpe import decode_geometry
 
 __all__ = ["PoseEstimator", "solve_pnp", "FEATURE_SIZE", "STAGE_CROP", "STAGE_MULTI",
            "STAGE_EXTRACTOR", "STAGE_PNP", "iter_stage"]
@@ -412,9 +413,7 @@ class PoseEstimator:
 
     def coords_from_features(self, G: torch.Tensor) -> torch.Tensor:
         """Normalised object coordinates (B, 3, H, W) from the predicted geometric feature."""
-        if self.feature == "xyz":
-            return G
-        return decode_positional_encoding_image(G, self.n_freqs)
+        return decode_geometry(G, self.feature, self.n_freqs)
 
     def pnp_from_features(self, G, mask_visib, K64, obj_ids: Sequence[int]) -> list:
         """PnP poses of a batch from predicted features: ``G`` (B, C_g, 64, 64), ``mask_visib``

@@ -352,7 +352,7 @@ class Trainer:
                                               prob=cfg.aug.occlusion_prob)
             image, modal = image.to(dev), modal.to(dev)
         oi = b["obj_index"]
-        target = {"G": self.model.encode(gt["coords"], gt["mask"]), "mask_visib": modal,
+        target = {"G": self.model.encode(gt["coords"], gt["mask"], b["R"], b["K"]), "mask_visib": modal,
                   "mask": gt["mask"], "R": b["R"], "t": b["t"], "K": b["K"],
                   "diameter": self.diameters.to(dev)[oi]}
         out = self.net(image, oi, b["K"], self.refs, render_fn=self.render)

@@ -16,7 +16,8 @@ the plain CosyPose update), :mod:`.voting` (medoids), :mod:`.grid` (DProST grid 
 """
 
 from .camera import (backproject, crop_affine_cv2, crop_box_from_bbox, crop_image, crop_intrinsics,
-                     focal_mean, project_camera_points, project_points, transform_points)
+                     focal_mean, object_ray_directions, project_camera_points, project_points,
+                     transform_points)
 from .encoding import (decode_positional_encoding, decode_positional_encoding_image,
                        normalization_params, normalize_coords, pe_channels, positional_encoding,
                        positional_encoding_image)
@@ -36,6 +37,7 @@ __all__ = [
     "ray_rotation", "egocentric_to_allocentric", "allocentric_to_egocentric",
     # camera
     "transform_points", "project_camera_points", "project_points", "backproject",
+    "object_ray_directions",
     "crop_box_from_bbox", "crop_intrinsics", "crop_affine_cv2", "crop_image", "focal_mean",
     # encoding
     "normalization_params", "normalize_coords", "positional_encoding", "positional_encoding_image",

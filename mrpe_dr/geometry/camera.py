@@ -35,6 +35,7 @@ __all__ = [
     "project_camera_points",
     "project_points",
     "backproject",
+    "object_ray_directions",
     "crop_box_from_bbox",
     "crop_intrinsics",
     "crop_affine_cv2",
@@ -102,6 +103,30 @@ def backproject(uv: torch.Tensor, z: torch.Tensor, K: torch.Tensor) -> torch.Ten
     h = torch.cat((uv, torch.ones_like(uv[..., :1])), dim=-1)
     rays = h @ torch.linalg.inv(K).transpose(-1, -2)
     return rays * z[..., None]
+
+
+def object_ray_directions(R: torch.Tensor, K: torch.Tensor, height: int, width: int) -> torch.Tensor:
+    """Unit directions, in the object frame, of the camera rays through the pixel centres.
+
+    ``d(u, v) = R^T K^-1 (u + 0.5, v + 0.5, 1) / |...|`` (the ray of pixel ``(u, v)``, rotated
+    from the camera into the object frame of the pose ``x_cam = R x_obj + t``; ``t`` does not
+    matter). The "normalized camera-to-object ray direction" of the paper's ``(X, Y, Z, d)``
+    geometric feature.
+
+    Args:
+        R: (..., 3, 3) rotations; K: (..., 3, 3) intrinsics of a ``height x width`` image.
+    Returns:
+        (..., 3, height, width) unit vectors, dtype of ``R``.
+    """
+    _check_last(R, (3, 3), "R")
+    _check_last(K, (3, 3), "K")
+    v, u = torch.meshgrid(torch.arange(height, dtype=R.dtype, device=R.device) + 0.5,
+                          torch.arange(width, dtype=R.dtype, device=R.device) + 0.5, indexing="ij")
+    h = torch.stack((u, v, torch.ones_like(u)), dim=-1).reshape(-1, 3)  # (HW, 3)
+    M = R.transpose(-1, -2) @ torch.linalg.inv(K.to(R))  # (..., 3, 3)
+    d = torch.einsum("...ij,nj->...in", M, h)  # (..., 3, HW)
+    d = d / d.norm(dim=-2, keepdim=True)
+    return d.reshape(*d.shape[:-1], height, width)
 
 
 def focal_mean(K):

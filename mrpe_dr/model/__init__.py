@@ -11,11 +11,13 @@
 from .extractor import ExtractorConfig, FeatureExtractor, adain
 from .heads import PoseHead, PoseHeadConfig, multi_reference_channels, single_reference_channels
 from .losses import LossConfig, MRPELoss, feature_losses, masked_l1, mrpe_loss, pose_loss
-from .mrpe import MRPE, MRPEConfig, ReferenceBank, encode_geometry, resize_to_features
+from .mrpe import (MRPE, MRPEConfig, ReferenceBank, decode_geometry, encode_geometry, needs_rays,
+                   resize_to_features)
 
 __all__ = [
     "ExtractorConfig", "FeatureExtractor", "adain",
     "PoseHead", "PoseHeadConfig", "multi_reference_channels", "single_reference_channels",
-    "MRPE", "MRPEConfig", "ReferenceBank", "encode_geometry", "resize_to_features",
+    "MRPE", "MRPEConfig", "ReferenceBank", "encode_geometry", "decode_geometry", "needs_rays",
+    "resize_to_features",
     "LossConfig", "MRPELoss", "mrpe_loss", "feature_losses", "masked_l1", "pose_loss",
 ]

@@ -3,8 +3,10 @@
 ``FeatureExtractor(cfg)(image (B,3,S,S) in [0,1], obj_index (B,) long)`` returns, at 64x64 whatever
 the input size S,
 
-* ``G`` (B,C_g,64,64): the geometric feature, ``tanh``-bounded (PE and normalized coords are in
-  [-1,1]); C_g = 6N for ``feature='pe'`` (channel layout of ``positional_encoding``), 3 for 'xyz';
+* ``G`` (B,C_g,64,64): the geometric feature, ``tanh``-bounded (PE, normalized coords and unit ray
+  directions are in [-1,1]); C_g = 6N for ``feature='pe'`` (channel layout of
+  ``positional_encoding``), 3 for 'xyz', 6 for 'xyz_ray' (X, Y, Z, d), 12N for 'pe_ray'
+  (gamma_N(X, Y, Z, d)); see :func:`mrpe_dr.model.mrpe.encode_geometry`;
 * ``E`` (B,C_g,64,64): the predicted per-channel error ``|G - G_gt|``, ``2 * sigmoid`` so in [0,2]
   (the range of the target);
 * ``mask_visib`` (B,1,64,64): modal mask M_q- (probabilities, sigmoid);
@@ -72,10 +74,22 @@ import torch.nn.functional as F
 __all__ = [
     "ExtractorConfig", "FeatureExtractor", "AdaIN", "adain", "ResNetEncoder", "ConvNeXtEncoder",
     "build_encoder", "load_pretrained_encoder", "convert_convnext_official", "FEATURE_SIZE",
+    "FEATURE_TYPES", "geo_channels",
 ]
 
 FEATURE_SIZE = 64
 """Side of every feature map the extractor outputs and the pose heads consume."""
+
+FEATURE_TYPES = ("pe", "xyz", "xyz_ray", "pe_ray")
+"""Geometric feature types (paper, ablation I (a)): gamma_N(X,Y,Z), (X,Y,Z), (X,Y,Z,d),
+gamma_N(X,Y,Z,d), with d the unit camera ray direction in the object frame."""
+
+
+def geo_channels(feature: str, n_freqs: int) -> int:
+    """Channels of a geometric feature type: 6N, 3, 6, 12N."""
+    if feature not in FEATURE_TYPES:
+        raise ValueError(f"unknown geometric feature {feature!r} (expected one of {list(FEATURE_TYPES)})")
+    return {"pe": 6 * n_freqs, "xyz": 3, "xyz_ray": 6, "pe_ray": 12 * n_freqs}[feature]
 
 _PRESETS = {
     # backbone: (depths, widths, decoder_widths)
@@ -105,7 +119,7 @@ class ExtractorConfig:
     input_size: int = 128
     """Side S of the square query crop; the encoder's output stride is S/16."""
     feature: str = "pe"
-    """Geometric feature: 'pe' (gamma_N of the normalized coords, 6N channels) or 'xyz' (3)."""
+    """Geometric feature: 'pe' (gamma_N(X,Y,Z), 6N ch), 'xyz' (3), 'xyz_ray' (X,Y,Z,d: 6), 'pe_ray' (12N)."""
     n_freqs: int = 5
     """N, number of positional-encoding frequencies (used when feature='pe')."""
     n_objects: int = 1
@@ -124,8 +138,8 @@ class ExtractorConfig:
         and by ``FeatureExtractor``)."""
         if self.backbone not in _PRESETS:
             raise ValueError(f"key 'backbone': expected one of {list(_PRESETS)}, got {self.backbone!r}")
-        if self.feature not in ("pe", "xyz"):
-            raise ValueError(f"key 'feature': expected 'pe' or 'xyz', got {self.feature!r}")
+        if self.feature not in FEATURE_TYPES:
+            raise ValueError(f"key 'feature': expected one of {list(FEATURE_TYPES)}, got {self.feature!r}")
         d, w, dw = self.resolved()
         if self.backbone in _FIXED:
             pd, pw, _ = _PRESETS[self.backbone]
@@ -155,8 +169,8 @@ class ExtractorConfig:
 
     @property
     def geo_channels(self) -> int:
-        """Channels of G (and of E): 6N for 'pe', 3 for 'xyz'."""
-        return 6 * self.n_freqs if self.feature == "pe" else 3
+        """Channels of G (and of E): 6N 'pe', 3 'xyz', 6 'xyz_ray', 12N 'pe_ray'."""
+        return geo_channels(self.feature, self.n_freqs)
 
     @property
     def output_stride(self) -> int:

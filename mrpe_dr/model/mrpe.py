@@ -43,32 +43,72 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from ..geometry import medoid_pose, plain_update, positional_encoding_image, untangled_update
-from .extractor import FEATURE_SIZE, ExtractorConfig, FeatureExtractor
+from ..geometry import (decode_positional_encoding, decode_positional_encoding_image, medoid_pose,
+                        object_ray_directions, plain_update, positional_encoding,
+                        positional_encoding_image, untangled_update)
+from .extractor import FEATURE_SIZE, FEATURE_TYPES, ExtractorConfig, FeatureExtractor
 from .heads import (PoseHead, PoseHeadConfig, multi_reference_channels, query_feature,
                     reference_feature, render_feature, single_reference_channels)
 
-__all__ = ["MRPEConfig", "MRPE", "ReferenceBank", "encode_geometry", "resize_to_features",
-           "RenderFn"]
+__all__ = ["MRPEConfig", "MRPE", "ReferenceBank", "encode_geometry", "decode_geometry",
+           "needs_rays", "resize_to_features", "RenderFn"]
 
 RenderFn = Callable[..., dict]
 """``render_fn(obj_ids, R, t, K, height, width) -> dict(coords, mask, mask_visib, ...)``."""
 
 
 def encode_geometry(coords: torch.Tensor, mask: torch.Tensor, feature: str = "pe",
-                    n_freqs: int = 5) -> torch.Tensor:
+                    n_freqs: int = 5, rays: torch.Tensor | None = None) -> torch.Tensor:
     """Geometric feature of a coordinate image: the target of G_q and the content of G_r, G_m.
 
-    coords (...,3,H,W) normalized object coords, mask (...,1,H,W) -> (...,C_g,H,W): ``'pe'``:
-    ``positional_encoding_image(coords, mask, n_freqs)`` (6N channels, 0 on background);
-    ``'xyz'``: the coords themselves, 0 on background (3 channels).
+    coords (...,3,H,W) normalized object coords, mask (...,1,H,W) -> (...,C_g,H,W), 0 on the
+    background (``mask <= 0.5``):
+
+    * ``'pe'``: ``positional_encoding_image(coords, mask, n_freqs)``, gamma_N(X,Y,Z), 6N channels;
+    * ``'xyz'``: the coords themselves, 3 channels;
+    * ``'xyz_ray'``: ``[coords, rays]``, 6 channels;
+    * ``'pe_ray'``: gamma_N of the 6-vector ``(X, Y, Z, d)`` (layout of ``positional_encoding``
+      with D = 6: per frequency 6 sines then 6 cosines), 12N channels.
+
+    ``rays`` (...,3,H,W): the unit ray directions in the object frame
+    (:func:`mrpe_dr.geometry.camera.object_ray_directions`), required by the ``*_ray`` types.
     """
+    obj = mask > 0.5 if mask.dtype != torch.bool else mask
+    zero = torch.zeros((), dtype=coords.dtype, device=coords.device)
     if feature == "pe":
         return positional_encoding_image(coords, mask, n_freqs, background=0.0)
     if feature == "xyz":
-        obj = mask > 0.5 if mask.dtype != torch.bool else mask
-        return torch.where(obj, coords, torch.zeros((), dtype=coords.dtype, device=coords.device))
-    raise ValueError(f"unknown geometric feature {feature!r} (expected 'pe' or 'xyz')")
+        return torch.where(obj, coords, zero)
+    if feature in ("xyz_ray", "pe_ray"):
+        if rays is None or rays.shape != coords.shape:
+            raise ValueError(f"feature {feature!r} needs the ray directions (rays) of shape "
+                             f"{tuple(coords.shape)}, got {None if rays is None else tuple(rays.shape)}")
+        x = torch.cat((coords, rays.to(coords)), dim=-3)
+        if feature == "pe_ray":
+            x = positional_encoding(x.movedim(-3, -1), n_freqs).movedim(-1, -3)
+        return torch.where(obj, x, zero)
+    raise ValueError(f"unknown geometric feature {feature!r} (expected one of {list(FEATURE_TYPES)})")
+
+
+def decode_geometry(G: torch.Tensor, feature: str = "pe", n_freqs: int = 5) -> torch.Tensor:
+    """Normalized object coordinates (...,3,H,W) from a geometric feature image (...,C_g,H,W):
+    the inverse of :func:`encode_geometry` on the object (coarse-to-fine phase unwrapping for the
+    PE types, :func:`~mrpe_dr.geometry.encoding.decode_positional_encoding`)."""
+    if feature == "xyz":
+        return G
+    if feature == "xyz_ray":
+        return G[..., :3, :, :]
+    if feature == "pe":
+        return decode_positional_encoding_image(G, n_freqs)
+    if feature == "pe_ray":
+        x = decode_positional_encoding(G.movedim(-3, -1), n_freqs, dim=6).movedim(-1, -3)
+        return x[..., :3, :, :]
+    raise ValueError(f"unknown geometric feature {feature!r} (expected one of {list(FEATURE_TYPES)})")
+
+
+def needs_rays(feature: str) -> bool:
+    """Whether a geometric feature type includes the ray direction d."""
+    return feature.endswith("_ray")
 
 
 def resize_to_features(image: torch.Tensor, size: int = FEATURE_SIZE) -> torch.Tensor:
@@ -149,7 +189,11 @@ class ReferenceBank:
 
     def features(self, obj_index: torch.Tensor, feature: str = "pe", n_freqs: int = 5) -> torch.Tensor:
         """``F_r`` of the samples' objects: obj_index (B,) -> (B,M,C_g+5,64,64)."""
-        G = encode_geometry(self.coords[obj_index], self.mask[obj_index], feature, n_freqs)
+        coords = self.coords[obj_index]
+        rays = None
+        if needs_rays(feature):
+            rays = object_ray_directions(self.R[obj_index], self.K[obj_index], *coords.shape[-2:])
+        G = encode_geometry(coords, self.mask[obj_index], feature, n_freqs, rays)
         return reference_feature(G, self.image[obj_index], self.mask_visib[obj_index],
                                  self.mask[obj_index])
 
@@ -188,10 +232,22 @@ class MRPE(nn.Module):
         self.multi_head = PoseHead(multi_reference_channels(g), cfg.head)
         self.single_head = PoseHead(single_reference_channels(g), cfg.head)
 
-    def encode(self, coords: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-        """:func:`encode_geometry` with this model's feature type and N."""
+    def encode(self, coords: torch.Tensor, mask: torch.Tensor, R: torch.Tensor | None = None,
+               K: torch.Tensor | None = None) -> torch.Tensor:
+        """:func:`encode_geometry` with this model's feature type and N; the ``*_ray`` types need
+        the pose rotation ``R`` (B,3,3) and intrinsics ``K`` (B,3,3) of the coordinate image."""
         e = self.cfg.extractor
-        return encode_geometry(coords, mask, e.feature, e.n_freqs)
+        rays = None
+        if needs_rays(e.feature):
+            if R is None or K is None:
+                raise ValueError(f"MRPE.encode: feature {e.feature!r} needs R and K")
+            rays = object_ray_directions(R.to(coords), K.to(coords), *coords.shape[-2:])
+        return encode_geometry(coords, mask, e.feature, e.n_freqs, rays)
+
+    def decode(self, G: torch.Tensor) -> torch.Tensor:
+        """:func:`decode_geometry` with this model's feature type and N."""
+        e = self.cfg.extractor
+        return decode_geometry(G, e.feature, e.n_freqs)
 
     def forward(self, image: torch.Tensor, obj_index: torch.Tensor, K_q: torch.Tensor,
                 refs: ReferenceBank, render_fn: RenderFn | None = None,
@@ -236,7 +292,7 @@ class MRPE(nn.Module):
             # by autograd for the backward pass
             coords = r["coords"].to(image, copy=True)
             mask, mask_visib = r["mask"].to(image, copy=True), r["mask_visib"].to(image, copy=True)
-            F_m = render_feature(self.encode(coords, mask), mask_visib, mask)
+            F_m = render_feature(self.encode(coords, mask, R_in, K_q), mask_visib, mask)
             dv_rot, dv_xyz = self.single_head(torch.cat((F_q, F_m), dim=1))
             R_cur, t_cur = plain_update(dv_rot, dv_xyz, R_in, t_in, K_q, S)
             refined.append((R_cur, t_cur))
