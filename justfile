@@ -53,3 +53,15 @@ bench-lmo *ARGS: (bench-lm ARGS)
 # benchmark run on the 21 YCB-Video meshes of ../shared/data/ycbv_models (skipped where absent)
 bench-ycbv *ARGS:
     @if [ -d ../shared/data/ycbv_models ]; then {{python}} -m mrpe_dr.demo --data data/bench_ycbv --out runs/bench_ycbv --synth-config configs/bench/synth_ycbv.yaml --train-config configs/bench/train_ycbv.yaml {{ARGS}}; else echo "bench-ycbv: skipped, ../shared/data/ycbv_models is absent"; fi
+
+# one of the paper's ablations on the demo data (after `just demo`, the baseline): just ablation NAME [key=value ...]
+ablation NAME *ARGS:
+    {{python}} bench/ablations.py run {{NAME}} {{ARGS}}
+
+# table of the demo baseline and the ablations run so far (ADD(-S), pose errors, feature quality)
+ablation-table *NAMES:
+    {{python}} bench/ablations.py table {{NAMES}}
+
+# feature quality of a checkpoint's G_q (coordinate error in mm, mask IoU): just eval-features --checkpoint CKPT --dataset DIR
+eval-features *ARGS:
+    {{python}} -m mrpe_dr.eval_features {{ARGS}}

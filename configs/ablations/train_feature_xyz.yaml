@@ -1,7 +1,7 @@
-# geometric feature (X, Y, Z) instead of gamma5(X, Y, Z)
-# Ablation (paper Tab. ablation I/II) on the demo data, 2400 steps like the baseline run
-# (python -m mrpe_dr.demo --train-steps 2400). Run: just train --config configs/ablations/train_feature_xyz.yaml
-# then: python -m mrpe_dr.eval --dataset data/demo --split test --checkpoint runs/ablations/feature_xyz/last.pt --out runs/ablations/feature_xyz_eval_lm scene_ids=[1]
+# Ablation: geometric feature (X, Y, Z) instead of gamma5(X, Y, Z)  [paper: ablation I (a)]
+# Everything else is the `just demo` training (configs/demo/train.yaml: same data, 700 steps),
+# whose run is the baseline. Run: just ablation feature_xyz   (train + eval on both test scenes +
+# feature report; longer: just ablation feature_xyz optim.steps=2400). Table: just ablation-table
 out: runs/ablations/feature_xyz
 data:
   dataset: data/demo
@@ -18,8 +18,8 @@ model:
   n_iters_train: 2
   n_iters_test: 4
 optim:
-  lr: 0.0004
-  steps: 2400
+  lr: 4.0e-4
+  steps: 700
   batch_size: 16
   warmup_steps: 50
 aug:

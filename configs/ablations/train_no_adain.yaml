@@ -1,7 +1,7 @@
-# without AdaIN (class-agnostic InstanceNorm)
-# Ablation (paper Tab. ablation I/II) on the demo data, 2400 steps like the baseline run
-# (python -m mrpe_dr.demo --train-steps 2400). Run: just train --config configs/ablations/train_no_adain.yaml
-# then: python -m mrpe_dr.eval --dataset data/demo --split test --checkpoint runs/ablations/no_adain/last.pt --out runs/ablations/no_adain_eval_lm scene_ids=[1]
+# Ablation: without AdaIN (class-agnostic InstanceNorm)  [ablation II]
+# Everything else is the `just demo` training (configs/demo/train.yaml: same data, 700 steps),
+# whose run is the baseline. Run: just ablation no_adain   (train + eval on both test scenes +
+# feature report; longer: just ablation no_adain optim.steps=2400). Table: just ablation-table
 out: runs/ablations/no_adain
 data:
   dataset: data/demo
@@ -18,8 +18,8 @@ model:
   n_iters_train: 2
   n_iters_test: 4
 optim:
-  lr: 0.0004
-  steps: 2400
+  lr: 4.0e-4
+  steps: 700
   batch_size: 16
   warmup_steps: 50
 aug:

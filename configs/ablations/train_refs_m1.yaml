@@ -1,7 +1,7 @@
-# M = 1 reference (make them: just render-refs dataset=data/demo num_refs=1 out=runs/demo/refs_M1)
-# Ablation (paper Tab. ablation I/II) on the demo data, 2400 steps like the baseline run
-# (python -m mrpe_dr.demo --train-steps 2400). Run: just train --config configs/ablations/train_refs_m1.yaml
-# then: python -m mrpe_dr.eval --dataset data/demo --split test --checkpoint runs/ablations/refs_m1/last.pt --out runs/ablations/refs_m1_eval_lm scene_ids=[1]
+# Ablation: M = 1 reference (the runner renders them into runs/demo/refs_M1)  [ablation II]
+# Everything else is the `just demo` training (configs/demo/train.yaml: same data, 700 steps),
+# whose run is the baseline. Run: just ablation refs_m1   (train + eval on both test scenes +
+# feature report; longer: just ablation refs_m1 optim.steps=2400). Table: just ablation-table
 out: runs/ablations/refs_m1
 data:
   dataset: data/demo
@@ -17,8 +17,8 @@ model:
   n_iters_train: 2
   n_iters_test: 4
 optim:
-  lr: 0.0004
-  steps: 2400
+  lr: 4.0e-4
+  steps: 700
   batch_size: 16
   warmup_steps: 50
 aug:
