@@ -22,7 +22,9 @@ jitter), run through the extractor, and compared with the ground truth rendered 
   (``gamma(-1) = gamma(1)``) and decode to either end, which counts as an error here;
 * ``pe_l1`` (PE models, 'pe' and 'pe_ray'): the masked L1 of ``G_q`` against ``gamma_N(x)`` per frequency
   ``2^0..2^(N-1)``, beside ``pe_l1_zero``, that of predicting 0 (the scale of "nothing learnt");
-* ``iou_visib`` / ``iou_amodal``: IoU of the predicted masks (> 0.5) with the ground truth.
+* ``iou_visib`` / ``iou_amodal``: IoU of the predicted masks (> 0.5) with the ground truth;
+* ``rgb_l1`` ('rgb' models, which have no coordinates: the coordinate errors are NaN): the masked
+  L1 of ``G_q`` against ``2 color - 1``.
 
 Per-object values are means over the object's instances; ``all`` is the mean over objects.
 Writes ``features.json`` and ``features.png`` (rows: crop, true coordinates, predicted
@@ -135,6 +137,12 @@ def evaluate_features(checkpoint, dataset, split: str = "test", scene_ids=None,
     renderer = FeatureRenderer(meshes)
     norm = {o: normalization_params(np.asarray(meshes[o].vertices)) for o in obj_ids}
     sym_R, sym_t = symmetry_tensors(infos, obj_ids)
+    is_rgb = ecfg.feature == "rgb"
+    colors = None
+    if is_rgb:
+        from .render.colors import SurfaceColors
+
+        colors = SurfaceColors.from_dataset(dataset, obj_ids)
     per: dict[int, dict[str, list]] = {o: {} for o in obj_ids}
     pics: dict[int, list] = {o: [] for o in obj_ids}
     N = ecfg.n_freqs
@@ -150,7 +158,7 @@ def evaluate_features(checkpoint, dataset, split: str = "test", scene_ids=None,
             ext = model.extractor(b["image"], b["obj_index"])
         modal = b["mask_visib"] * gt["mask"]
         G = ext["G"]
-        pred_n = decode_geometry(G, ecfg.feature, N)
+        pred_n = torch.full_like(gt["coords"], float("nan")) if is_rgb else decode_geometry(G, ecfg.feature, N)
         oi = b["obj_index"]
         c = torch.stack([torch.as_tensor(norm[int(o)][0]) for o in b["obj_id"]]).float()
         s = torch.tensor([float(norm[int(o)][1]) for o in b["obj_id"]])
@@ -159,6 +167,9 @@ def evaluate_features(checkpoint, dataset, split: str = "test", scene_ids=None,
         diam = torch.tensor([infos[int(o)]["diameter"] / 1000.0 for o in b["obj_id"]])
         iou_v = mask_iou(ext["mask_visib"], modal)
         iou_a = mask_iou(ext["mask"], gt["mask"])
+        if is_rgb:
+            G_gt = encode_geometry(gt["coords"], gt["mask"], "rgb", N,
+                                   color=colors.lookup(b["obj_id"], gt["coords"], gt["mask"]))
         if is_pe:
             rays = object_ray_directions(b["R"], b["K"], 64, 64) if needs_rays(ecfg.feature) else None
             G_gt = encode_geometry(gt["coords"], gt["mask"], ecfg.feature, N, rays)
@@ -171,9 +182,12 @@ def evaluate_features(checkpoint, dataset, split: str = "test", scene_ids=None,
             r = per[o]
             r.setdefault("coord_err_mm", []).append(float(e.median()) * 1000.0)
             r.setdefault("coord_err_rel", []).append(100.0 * float(e.median() / diam[k]))
-            r.setdefault("pix_within_10pct", []).append(100.0 * float((e < 0.1 * diam[k]).double().mean()))
+            within = float("nan") if is_rgb else 100.0 * float((e < 0.1 * diam[k]).double().mean())
+            r.setdefault("pix_within_10pct", []).append(within)
             r.setdefault("iou_visib", []).append(100.0 * float(iou_v[k]))
             r.setdefault("iou_amodal", []).append(100.0 * float(iou_a[k]))
+            if is_rgb:
+                r.setdefault("rgb_l1", []).append(float((G[k] - G_gt[k]).abs()[:, mk].mean()))
             if is_pe:
                 l1 = (G[k] - G_gt[k]).abs()[:, mk].mean(1).view(N, -1).mean(1)
                 l0 = G_gt[k].abs()[:, mk].mean(1).view(N, -1).mean(1)
@@ -183,15 +197,16 @@ def evaluate_features(checkpoint, dataset, split: str = "test", scene_ids=None,
                 img = (b["image"][k].permute(1, 2, 0).numpy() * 255).astype(np.uint8)
                 img = cv2.resize(img, (64, 64), interpolation=cv2.INTER_AREA)
                 mnp = mk.numpy()
-                em = np.clip(err[k].numpy() / (0.1 * float(diam[k])), 0, 1)
+                em = np.nan_to_num(np.clip(err[k].numpy() / (0.1 * float(diam[k])), 0, 1))
                 heat = cv2.applyColorMap((em * 255).astype(np.uint8), cv2.COLORMAP_INFERNO)[..., ::-1].copy()
                 heat[em >= 1] = 255
                 heat[~mnp] = 0
-                tiles = [img, _coords_rgb(gt["coords"][k].numpy(), mnp),
-                         _coords_rgb(pred_n[k].numpy(), mnp), heat]
+                shown_gt, shown = (G_gt[k], G[k]) if is_rgb else (gt["coords"][k], pred_n[k])
+                tiles = [img, _coords_rgb(shown_gt.numpy(), mnp), _coords_rgb(shown.numpy(), mnp), heat]
                 up = [cv2.resize(t, (128, 128), interpolation=cv2.INTER_NEAREST) for t in tiles]
                 put_label(up[0], f"obj {o}")
-                put_label(up[3], f"{r['coord_err_mm'][-1]:.1f} mm")
+                if not is_rgb:
+                    put_label(up[3], f"{r['coord_err_mm'][-1]:.1f} mm")
                 pics[o].append(np.concatenate(up, axis=1))
 
     def agg(rows: dict) -> dict:
@@ -205,6 +220,8 @@ def evaluate_features(checkpoint, dataset, split: str = "test", scene_ids=None,
     keys = ["coord_err_mm", "coord_err_rel", "pix_within_10pct", "iou_visib", "iou_amodal"]
     if is_pe:
         keys += ["pe_l1", "pe_l1_zero"]
+    if is_rgb:
+        keys += ["rgb_l1"]
     allv = {}
     for key in keys:
         vals = [np.asarray(per_obj[o][key]) for o in per_obj]

@@ -171,13 +171,15 @@ class PoseEstimator:
         input_size: side of the network's input crop; default ``model.cfg.extractor.input_size``.
         crop_scale: zoom-in crop side relative to ``max(w, h)`` of the box.
         method: ``'mrpe'`` or ``'pnp'``.
+        colors: a :class:`mrpe_dr.render.SurfaceColors` (required by feature 'rgb': adds
+            ``color`` to the renders and to the references).
         pnp_reproj_px, pnp_iterations, pnp_min_points: see :func:`solve_pnp`.
     """
 
     def __init__(self, model, refs, renderer, obj_ids: Sequence[int] | None = None,
                  device="cpu", n_iters: int = 4, input_size: int | None = None,
                  crop_scale: float = 1.5, method: str = "mrpe", pnp_reproj_px: float = 1.0,
-                 pnp_iterations: int = 150, pnp_min_points: int = 6):
+                 pnp_iterations: int = 150, pnp_min_points: int = 6, colors=None):
         if method not in ("mrpe", "pnp"):
             raise ValueError(f"method must be 'mrpe' or 'pnp', got {method!r}")
         if n_iters < 0:
@@ -188,6 +190,11 @@ class PoseEstimator:
         self.model = model.to(self.device).eval()
         ecfg = model.cfg.extractor
         self.feature = ecfg.feature
+        if self.feature == "rgb" and colors is None:
+            raise ValueError("feature 'rgb' needs the objects' surface colours (colors=SurfaceColors)")
+        if self.feature == "rgb" and method == "pnp":
+            raise ValueError("method 'pnp' needs a coordinate feature; this model's is 'rgb'")
+        self.colors = colors
         self.n_freqs = int(ecfg.n_freqs)
         self.input_size = int(input_size if input_size is not None else ecfg.input_size)
         self.n_iters = int(n_iters)
@@ -213,12 +220,9 @@ class PoseEstimator:
             raise ValueError(f"the references hold objects {ref_ids}, none of {self.obj_ids}")
         rows = [refs.index_of(o) if o in ref_ids else refs.index_of(have[0]) for o in self.obj_ids]
         idx = torch.tensor(rows, dtype=torch.long)
-        from .model.mrpe import ReferenceBank
-
-        self.refs = ReferenceBank(torch.tensor(self.obj_ids, dtype=torch.long),
-                                  *(getattr(refs, k)[idx] for k in
-                                    ("R", "t", "K", "image", "coords", "mask_visib", "mask"))
-                                  ).to(self.device)
+        if self.feature == "rgb" and refs.color is None:
+            refs = refs.with_colors(colors)
+        self.refs = refs.select(idx, torch.tensor(self.obj_ids, dtype=torch.long)).to(self.device)
         rend_ids = set(int(o) for o in getattr(renderer, "obj_ids", self.obj_ids))
         self.known = sorted(o for o in self.obj_ids if o in ref_ids and o in rend_ids)
         self.norm_params = {}
@@ -289,6 +293,13 @@ class PoseEstimator:
         bank = ReferenceBank.from_objects(per_obj)
         renderer = FeatureRenderer(meshes, variant=variant)
         model = build_model(ck, device)
+        if model.cfg.extractor.feature == "rgb" and "colors" not in kw:
+            if mesh_less:
+                raise CheckpointError(f"checkpoint {ck['_path']}: feature 'rgb' needs the objects' "
+                                      f"coloured meshes; the references {refs_dir} are mesh-less")
+            from .render.colors import SurfaceColors
+
+            kw["colors"] = SurfaceColors.from_dataset(dataset_root, obj_ids)
         est = cls(model, bank, renderer, obj_ids=[int(o) for o in ck["obj_ids"]], device=device,
                   **kw)
         est.checkpoint, est.meshes, est.mesh_less = ck, meshes, mesh_less
@@ -298,7 +309,10 @@ class PoseEstimator:
     # ------------------------------------------------------------------------------------------
     def render_fn(self, obj_ids, R, t, K, height, width):
         """The render function handed to the network (``renderer.render``)."""
-        return self.renderer.render(obj_ids, R, t, K, height, width)
+        out = self.renderer.render(obj_ids, R, t, K, height, width)
+        if self.colors is not None:
+            out = dict(out, color=self.colors.lookup(obj_ids, out["coords"], out["mask"]))
+        return out
 
     def stage_names(self) -> list[str]:
         """Timing stages of this estimator, in order."""

@@ -182,8 +182,9 @@ def symmetry_tensors(infos: dict, obj_ids, step: float = 0.05):
     return torch.tensor(Rs, dtype=torch.float32), torch.tensor(ts, dtype=torch.float32)
 
 
-def reference_bank(refs_dir, obj_ids):
-    """A :class:`~mrpe_dr.model.ReferenceBank` from a `render-refs` folder."""
+def reference_bank(refs_dir, obj_ids, colors=None):
+    """A :class:`~mrpe_dr.model.ReferenceBank` from a `render-refs` folder (with the surface
+    colours of ``colors``, a :class:`~mrpe_dr.render.SurfaceColors`, for feature 'rgb')."""
     from .model.mrpe import ReferenceBank
     from .refs import load_refs
 
@@ -193,7 +194,8 @@ def reference_bank(refs_dir, obj_ids):
         r = refs[int(o)]
         per[int(o)] = {"R": r["R"], "t": r["t"], "K": r["K"], "image": r["image"],
                        "coords": r["coords"], "mask_visib": r["mask_modal"], "mask": r["mask_amodal"]}
-    return ReferenceBank.from_objects(per)
+    bank = ReferenceBank.from_objects(per)
+    return bank.with_colors(colors) if colors is not None else bank
 
 
 class StepSampler(torch.utils.data.Sampler):
@@ -291,7 +293,12 @@ class Trainer:
         self.diameters = torch.tensor([infos[o]["diameter"] / 1000.0 for o in self.obj_ids])
         self.sym_R, self.sym_t = symmetry_tensors(infos, self.obj_ids, cfg.sym_step)
         self.refs_dir = cfg.data.refs or str(root / "refs")
-        self.refs = reference_bank(self.refs_dir, self.obj_ids).to(self.device)
+        self.colors = None
+        if cfg.model.extractor.feature == "rgb":
+            from .render.colors import SurfaceColors
+
+            self.colors = SurfaceColors.from_dataset(root, self.obj_ids)
+        self.refs = reference_bank(self.refs_dir, self.obj_ids, self.colors).to(self.device)
         from .render import FeatureRenderer
 
         variant = cfg.variant or ("cuda_ad_rgb" if cfg.device == "cuda" else "llvm_ad_rgb")
@@ -320,6 +327,8 @@ class Trainer:
         with self.timer.scope("render"):
             out = self.renderer.render(obj_ids.cpu(), R.detach().cpu().float(), t.detach().cpu().float(),
                                        K.detach().cpu().float(), height, width)
+            if self.colors is not None:
+                out = dict(out, color=self.colors.lookup(obj_ids.cpu(), out["coords"], out["mask"]))
             return {k: v.to(self.device) for k, v in out.items()}
 
     def state(self) -> dict:
@@ -352,7 +361,7 @@ class Trainer:
                                               prob=cfg.aug.occlusion_prob)
             image, modal = image.to(dev), modal.to(dev)
         oi = b["obj_index"]
-        target = {"G": self.model.encode(gt["coords"], gt["mask"], b["R"], b["K"]), "mask_visib": modal,
+        target = {"G": self.model.encode(gt["coords"], gt["mask"], b["R"], b["K"], gt.get("color")), "mask_visib": modal,
                   "mask": gt["mask"], "R": b["R"], "t": b["t"], "K": b["K"],
                   "diameter": self.diameters.to(dev)[oi]}
         out = self.net(image, oi, b["K"], self.refs, render_fn=self.render)

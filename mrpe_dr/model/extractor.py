@@ -6,7 +6,7 @@ the input size S,
 * ``G`` (B,C_g,64,64): the geometric feature, ``tanh``-bounded (PE, normalized coords and unit ray
   directions are in [-1,1]); C_g = 6N for ``feature='pe'`` (channel layout of
   ``positional_encoding``), 3 for 'xyz', 6 for 'xyz_ray' (X, Y, Z, d), 12N for 'pe_ray'
-  (gamma_N(X, Y, Z, d)); see :func:`mrpe_dr.model.mrpe.encode_geometry`;
+  (gamma_N(X, Y, Z, d)), 3 for 'rgb' (surface colour); see :func:`mrpe_dr.model.mrpe.encode_geometry`;
 * ``E`` (B,C_g,64,64): the predicted per-channel error ``|G - G_gt|``, ``2 * sigmoid`` so in [0,2]
   (the range of the target);
 * ``mask_visib`` (B,1,64,64): modal mask M_q- (probabilities, sigmoid);
@@ -80,16 +80,17 @@ __all__ = [
 FEATURE_SIZE = 64
 """Side of every feature map the extractor outputs and the pose heads consume."""
 
-FEATURE_TYPES = ("pe", "xyz", "xyz_ray", "pe_ray")
+FEATURE_TYPES = ("pe", "xyz", "xyz_ray", "pe_ray", "rgb")
 """Geometric feature types (paper, ablation I (a)): gamma_N(X,Y,Z), (X,Y,Z), (X,Y,Z,d),
-gamma_N(X,Y,Z,d), with d the unit camera ray direction in the object frame."""
+gamma_N(X,Y,Z,d), with d the unit camera ray direction in the object frame, and (R,G,B), the
+unlit surface colour (render-and-compare)."""
 
 
 def geo_channels(feature: str, n_freqs: int) -> int:
-    """Channels of a geometric feature type: 6N, 3, 6, 12N."""
+    """Channels of a geometric feature type: 6N, 3, 6, 12N, 3."""
     if feature not in FEATURE_TYPES:
         raise ValueError(f"unknown geometric feature {feature!r} (expected one of {list(FEATURE_TYPES)})")
-    return {"pe": 6 * n_freqs, "xyz": 3, "xyz_ray": 6, "pe_ray": 12 * n_freqs}[feature]
+    return {"pe": 6 * n_freqs, "xyz": 3, "xyz_ray": 6, "pe_ray": 12 * n_freqs, "rgb": 3}[feature]
 
 _PRESETS = {
     # backbone: (depths, widths, decoder_widths)
@@ -119,7 +120,7 @@ class ExtractorConfig:
     input_size: int = 128
     """Side S of the square query crop; the encoder's output stride is S/16."""
     feature: str = "pe"
-    """Geometric feature: 'pe' (gamma_N(X,Y,Z), 6N ch), 'xyz' (3), 'xyz_ray' (X,Y,Z,d: 6), 'pe_ray' (12N)."""
+    """Geometric feature: 'pe' (gamma_N(X,Y,Z), 6N ch), 'xyz' (3), 'xyz_ray' (6), 'pe_ray' (12N), 'rgb' (3)."""
     n_freqs: int = 5
     """N, number of positional-encoding frequencies (used when feature='pe')."""
     n_objects: int = 1

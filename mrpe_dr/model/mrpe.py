@@ -58,7 +58,8 @@ RenderFn = Callable[..., dict]
 
 
 def encode_geometry(coords: torch.Tensor, mask: torch.Tensor, feature: str = "pe",
-                    n_freqs: int = 5, rays: torch.Tensor | None = None) -> torch.Tensor:
+                    n_freqs: int = 5, rays: torch.Tensor | None = None,
+                    color: torch.Tensor | None = None) -> torch.Tensor:
     """Geometric feature of a coordinate image: the target of G_q and the content of G_r, G_m.
 
     coords (...,3,H,W) normalized object coords, mask (...,1,H,W) -> (...,C_g,H,W), 0 on the
@@ -68,10 +69,13 @@ def encode_geometry(coords: torch.Tensor, mask: torch.Tensor, feature: str = "pe
     * ``'xyz'``: the coords themselves, 3 channels;
     * ``'xyz_ray'``: ``[coords, rays]``, 6 channels;
     * ``'pe_ray'``: gamma_N of the 6-vector ``(X, Y, Z, d)`` (layout of ``positional_encoding``
-      with D = 6: per frequency 6 sines then 6 cosines), 12N channels.
+      with D = 6: per frequency 6 sines then 6 cosines), 12N channels;
+    * ``'rgb'``: ``2 color - 1`` (the unlit surface colour in [0,1] mapped to [-1,1]), 3 channels.
 
     ``rays`` (...,3,H,W): the unit ray directions in the object frame
-    (:func:`mrpe_dr.geometry.camera.object_ray_directions`), required by the ``*_ray`` types.
+    (:func:`mrpe_dr.geometry.camera.object_ray_directions`), required by the ``*_ray`` types;
+    ``color`` (...,3,H,W): the surface colour (:class:`mrpe_dr.render.SurfaceColors`), required
+    by ``'rgb'``.
     """
     obj = mask > 0.5 if mask.dtype != torch.bool else mask
     zero = torch.zeros((), dtype=coords.dtype, device=coords.device)
@@ -87,6 +91,11 @@ def encode_geometry(coords: torch.Tensor, mask: torch.Tensor, feature: str = "pe
         if feature == "pe_ray":
             x = positional_encoding(x.movedim(-3, -1), n_freqs).movedim(-1, -3)
         return torch.where(obj, x, zero)
+    if feature == "rgb":
+        if color is None or color.shape != coords.shape:
+            raise ValueError(f"feature 'rgb' needs the surface colour (color) of shape "
+                             f"{tuple(coords.shape)}, got {None if color is None else tuple(color.shape)}")
+        return torch.where(obj, 2.0 * color.to(coords) - 1.0, zero)
     raise ValueError(f"unknown geometric feature {feature!r} (expected one of {list(FEATURE_TYPES)})")
 
 
@@ -103,6 +112,9 @@ def decode_geometry(G: torch.Tensor, feature: str = "pe", n_freqs: int = 5) -> t
     if feature == "pe_ray":
         x = decode_positional_encoding(G.movedim(-3, -1), n_freqs, dim=6).movedim(-1, -3)
         return x[..., :3, :, :]
+    if feature == "rgb":
+        raise ValueError("feature 'rgb' holds colours, not coordinates: nothing to decode (the PnP "
+                         "baseline and the coordinate error need a coordinate feature)")
     raise ValueError(f"unknown geometric feature {feature!r} (expected one of {list(FEATURE_TYPES)})")
 
 
@@ -142,6 +154,8 @@ class ReferenceBank:
     """(O,M,1,64,64) modal masks M_r-."""
     mask: torch.Tensor
     """(O,M,1,64,64) amodal masks M_r+ (G_r is encoded inside it)."""
+    color: torch.Tensor | None = None
+    """(O,M,3,64,64) surface colours of the references (only for feature 'rgb'), or None."""
 
     def __post_init__(self) -> None:
         self.obj_ids = torch.as_tensor(self.obj_ids, dtype=torch.long)
@@ -153,7 +167,9 @@ class ReferenceBank:
         for k, shp in want.items():
             if tuple(getattr(self, k).shape) != shp:
                 raise ValueError(f"ReferenceBank.{k} must be {shp}, got {tuple(getattr(self, k).shape)}")
-        for k, c in (("image", 3), ("coords", 3), ("mask_visib", 1), ("mask", 1)):
+        for k, c in (("image", 3), ("coords", 3), ("mask_visib", 1), ("mask", 1), ("color", 3)):
+            if getattr(self, k) is None:
+                continue
             s = tuple(getattr(self, k).shape)
             if len(s) != 5 or s[:3] != (O, M, c) or s[3:] != (FEATURE_SIZE, FEATURE_SIZE):
                 raise ValueError(f"ReferenceBank.{k} must be (O,M,{c},{FEATURE_SIZE},{FEATURE_SIZE}) "
@@ -176,7 +192,24 @@ class ReferenceBank:
         def cv(x):
             return x.to(device=device, dtype=dtype if dtype is not None else x.dtype)
         return ReferenceBank(self.obj_ids.to(device), *(cv(getattr(self, k)) for k in
-                             ("R", "t", "K", "image", "coords", "mask_visib", "mask")))
+                             ("R", "t", "K", "image", "coords", "mask_visib", "mask")),
+                             color=None if self.color is None else cv(self.color))
+
+    def select(self, rows: torch.Tensor, obj_ids: torch.Tensor | None = None) -> "ReferenceBank":
+        """The bank with rows ``rows`` (long (O',)) in that order, relabelled ``obj_ids``."""
+        ids = self.obj_ids[rows] if obj_ids is None else torch.as_tensor(obj_ids, dtype=torch.long)
+        return ReferenceBank(ids, *(getattr(self, k)[rows] for k in
+                                    ("R", "t", "K", "image", "coords", "mask_visib", "mask")),
+                             color=None if self.color is None else self.color[rows])
+
+    def with_colors(self, colors) -> "ReferenceBank":
+        """The bank with ``color`` looked up from the coordinates (``colors``: a
+        :class:`mrpe_dr.render.SurfaceColors`), for feature 'rgb'."""
+        O, M = self.R.shape[:2]
+        ids = self.obj_ids[:, None].expand(O, M).reshape(-1)
+        col = colors.lookup(ids, self.coords.flatten(0, 1), self.mask.flatten(0, 1))
+        return ReferenceBank(self.obj_ids, self.R, self.t, self.K, self.image, self.coords,
+                             self.mask_visib, self.mask, color=col.view(O, M, 3, *col.shape[-2:]).to(self.coords))
 
     @classmethod
     def from_objects(cls, per_object: dict[int, dict[str, torch.Tensor]]) -> "ReferenceBank":
@@ -193,7 +226,13 @@ class ReferenceBank:
         rays = None
         if needs_rays(feature):
             rays = object_ray_directions(self.R[obj_index], self.K[obj_index], *coords.shape[-2:])
-        G = encode_geometry(coords, self.mask[obj_index], feature, n_freqs, rays)
+        color = None
+        if feature == "rgb":
+            if self.color is None:
+                raise ValueError("ReferenceBank.features: feature 'rgb' needs the references' "
+                                 "colours (ReferenceBank.with_colors)")
+            color = self.color[obj_index]
+        G = encode_geometry(coords, self.mask[obj_index], feature, n_freqs, rays, color)
         return reference_feature(G, self.image[obj_index], self.mask_visib[obj_index],
                                  self.mask[obj_index])
 
@@ -233,16 +272,17 @@ class MRPE(nn.Module):
         self.single_head = PoseHead(single_reference_channels(g), cfg.head)
 
     def encode(self, coords: torch.Tensor, mask: torch.Tensor, R: torch.Tensor | None = None,
-               K: torch.Tensor | None = None) -> torch.Tensor:
+               K: torch.Tensor | None = None, color: torch.Tensor | None = None) -> torch.Tensor:
         """:func:`encode_geometry` with this model's feature type and N; the ``*_ray`` types need
-        the pose rotation ``R`` (B,3,3) and intrinsics ``K`` (B,3,3) of the coordinate image."""
+        the pose rotation ``R`` (B,3,3) and intrinsics ``K`` (B,3,3) of the coordinate image,
+        ``'rgb'`` the surface colour (B,3,H,W) (the render function's ``color``)."""
         e = self.cfg.extractor
         rays = None
         if needs_rays(e.feature):
             if R is None or K is None:
                 raise ValueError(f"MRPE.encode: feature {e.feature!r} needs R and K")
             rays = object_ray_directions(R.to(coords), K.to(coords), *coords.shape[-2:])
-        return encode_geometry(coords, mask, e.feature, e.n_freqs, rays)
+        return encode_geometry(coords, mask, e.feature, e.n_freqs, rays, color)
 
     def decode(self, G: torch.Tensor) -> torch.Tensor:
         """:func:`decode_geometry` with this model's feature type and N."""
@@ -292,7 +332,13 @@ class MRPE(nn.Module):
             # by autograd for the backward pass
             coords = r["coords"].to(image, copy=True)
             mask, mask_visib = r["mask"].to(image, copy=True), r["mask_visib"].to(image, copy=True)
-            F_m = render_feature(self.encode(coords, mask, R_in, K_q), mask_visib, mask)
+            color = None
+            if self.cfg.extractor.feature == "rgb":
+                if "color" not in r:
+                    raise ValueError("MRPE.forward: feature 'rgb' needs a render_fn that returns "
+                                     "'color' (wrap it with mrpe_dr.render.SurfaceColors)")
+                color = r["color"].to(image, copy=True)
+            F_m = render_feature(self.encode(coords, mask, R_in, K_q, color), mask_visib, mask)
             dv_rot, dv_xyz = self.single_head(torch.cat((F_q, F_m), dim=1))
             R_cur, t_cur = plain_update(dv_rot, dv_xyz, R_in, t_in, K_q, S)
             refined.append((R_cur, t_cur))

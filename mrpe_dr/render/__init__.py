@@ -11,7 +11,8 @@ Conventions (OpenCV camera, pixel centres at +0.5, depth = camera z, normalized 
 coordinates) are fixed in :mod:`mrpe_dr.geometry.mitsuba_camera` and ``docs/render.md``.
 
 Modules: :mod:`.scene` (``mi.Mesh`` from trimesh, scenes), :mod:`.integrator` (``mrpe_aov``),
-:mod:`.sensor` (``mrpe_pinhole``), :mod:`.features` (:class:`FeatureRenderer`), :mod:`.interop`
+:mod:`.sensor` (``mrpe_pinhole``), :mod:`.features` (:class:`FeatureRenderer`), :mod:`.colors`
+(:class:`SurfaceColors`, surface colour from coordinates for the 'rgb' feature), :mod:`.interop`
 (projection and grid loss in Dr.Jit, wrapped for torch).
 """
 
@@ -20,7 +21,7 @@ from __future__ import annotations
 import mrpe_dr  # noqa: F401  (selects a usable libLLVM before Dr.Jit is imported)
 
 __all__ = ["DEFAULT_VARIANT", "SUPPORTED_VARIANTS", "VariantError", "set_variant", "ensure_variant", "variant",
-           "FeatureRenderer", "mitsuba_mesh", "build_scene", "object_scene_dict"]
+           "FeatureRenderer", "SurfaceColors", "mitsuba_mesh", "build_scene", "object_scene_dict"]
 
 DEFAULT_VARIANT = "llvm_ad_rgb"
 SUPPORTED_VARIANTS = ("llvm_ad_rgb", "cuda_ad_rgb")
@@ -85,6 +86,10 @@ def __getattr__(attr: str):
         from .features import FeatureRenderer
 
         return FeatureRenderer
+    if attr == "SurfaceColors":
+        from .colors import SurfaceColors
+
+        return SurfaceColors
     if attr in ("mitsuba_mesh", "build_scene", "object_scene_dict"):
         from . import scene
 

@@ -64,7 +64,7 @@ def test_ray_directions_point_from_the_camera_to_the_rendered_surface():
     assert err.max() < 1e-4
 
 
-@pytest.mark.parametrize("feature", FEATURE_TYPES)
+@pytest.mark.parametrize("feature", [f for f in FEATURE_TYPES if f != "rgb"])
 def test_encode_decode_every_feature_type(feature):
     g = torch.Generator().manual_seed(0)
     N = 4

@@ -1,0 +1,31 @@
+# Ablation: geometric feature (R, G, B): the unlit surface colour (render-and-compare)  [ablation I (a)]
+# Everything else is the `just demo` training (configs/demo/train.yaml: same data, 700 steps),
+# whose run is the baseline. Run: just ablation feature_rgb   (train + eval on both test scenes +
+# feature report; longer: just ablation feature_rgb optim.steps=2400). Table: just ablation-table
+out: runs/ablations/feature_rgb
+data:
+  dataset: data/demo
+  split: train_pbr
+  refs: runs/demo/refs
+  min_visib_fract: 0.2
+  num_workers: 1
+model:
+  extractor:
+    backbone: resnet
+    input_size: 128
+    n_freqs: 5
+    feature: rgb
+  n_iters_train: 2
+  n_iters_test: 4
+optim:
+  lr: 4.0e-4
+  steps: 700
+  batch_size: 16
+  warmup_steps: 50
+aug:
+  occlusion: true
+  dzi: true
+  color: true
+seed: 0
+log_every: 10
+ckpt_every: 50
