@@ -179,6 +179,6 @@ def test_config_validation_through_loader():
     with pytest.raises(ConfigError, match="fixed"):
         from_dict(MRPEConfig, {"extractor": {"backbone": "resnet34", "depths": [1, 1, 1, 1]}})
     with pytest.raises(ConfigError, match="feature"):
-        from_dict(MRPEConfig, {"extractor": {"feature": "rgb"}})
+        from_dict(MRPEConfig, {"extractor": {"feature": "depth"}})
     with pytest.raises(ConfigError, match="unknown key"):
         from_dict(MRPEConfig, {"extractor": {"widht": 3}})
