@@ -249,6 +249,8 @@ def format_report(rep: dict) -> str:
     if "pe_l1" in rep["all"]:
         lines += ["", "PE L1 per frequency 2^0..: " + " / ".join(f"{x:.3f}" for x in rep["all"]["pe_l1"])
                   + "  (predicting 0: " + " / ".join(f"{x:.3f}" for x in rep["all"]["pe_l1_zero"]) + ")"]
+    if "rgb_l1" in rep["all"]:
+        lines += ["", f"RGB feature (no coordinates): L1 of G_q against 2 colour - 1: {rep['all']['rgb_l1']:.3f}"]
     return "\n".join(lines)
 
 
