@@ -169,7 +169,7 @@ def evaluate_features(checkpoint, dataset, split: str = "test", scene_ids=None,
         iou_a = mask_iou(ext["mask"], gt["mask"])
         if is_rgb:
             G_gt = encode_geometry(gt["coords"], gt["mask"], "rgb", N,
-                                   color=colors.lookup(b["obj_id"], gt["coords"], gt["mask"]))
+                                   color=colors.add_to(gt, b["obj_id"])["color"])
         if is_pe:
             rays = object_ray_directions(b["R"], b["K"], 64, 64) if needs_rays(ecfg.feature) else None
             G_gt = encode_geometry(gt["coords"], gt["mask"], ecfg.feature, N, rays)

@@ -311,7 +311,7 @@ class PoseEstimator:
         """The render function handed to the network (``renderer.render``)."""
         out = self.renderer.render(obj_ids, R, t, K, height, width)
         if self.colors is not None:
-            out = dict(out, color=self.colors.lookup(obj_ids, out["coords"], out["mask"]))
+            out = self.colors.add_to(out, obj_ids)
         return out
 
     def stage_names(self) -> list[str]:

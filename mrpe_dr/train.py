@@ -328,7 +328,7 @@ class Trainer:
             out = self.renderer.render(obj_ids.cpu(), R.detach().cpu().float(), t.detach().cpu().float(),
                                        K.detach().cpu().float(), height, width)
             if self.colors is not None:
-                out = dict(out, color=self.colors.lookup(obj_ids.cpu(), out["coords"], out["mask"]))
+                out = self.colors.add_to(out, obj_ids.cpu())
             return {k: v.to(self.device) for k, v in out.items()}
 
     def state(self) -> dict:

@@ -130,6 +130,10 @@ def resize_to_features(image: torch.Tensor, size: int = FEATURE_SIZE) -> torch.T
     return F.interpolate(image, size=(size, size), mode="area")
 
 
+_BANK_FIELDS = ("R", "t", "K", "image", "coords", "mask_visib", "mask")
+"""The per-reference tensors of a :class:`ReferenceBank`, in constructor order (after obj_ids)."""
+
+
 @dataclass
 class ReferenceBank:
     """Offline references, M per object, stacked over the O objects of a dataset.
@@ -191,15 +195,13 @@ class ReferenceBank:
         """Copy on ``device`` with the float tensors cast to ``dtype`` (ids stay long)."""
         def cv(x):
             return x.to(device=device, dtype=dtype if dtype is not None else x.dtype)
-        return ReferenceBank(self.obj_ids.to(device), *(cv(getattr(self, k)) for k in
-                             ("R", "t", "K", "image", "coords", "mask_visib", "mask")),
+        return ReferenceBank(self.obj_ids.to(device), *(cv(getattr(self, k)) for k in _BANK_FIELDS),
                              color=None if self.color is None else cv(self.color))
 
     def select(self, rows: torch.Tensor, obj_ids: torch.Tensor | None = None) -> "ReferenceBank":
         """The bank with rows ``rows`` (long (O',)) in that order, relabelled ``obj_ids``."""
         ids = self.obj_ids[rows] if obj_ids is None else torch.as_tensor(obj_ids, dtype=torch.long)
-        return ReferenceBank(ids, *(getattr(self, k)[rows] for k in
-                                    ("R", "t", "K", "image", "coords", "mask_visib", "mask")),
+        return ReferenceBank(ids, *(getattr(self, k)[rows] for k in _BANK_FIELDS),
                              color=None if self.color is None else self.color[rows])
 
     def with_colors(self, colors) -> "ReferenceBank":
@@ -216,9 +218,8 @@ class ReferenceBank:
         """Stack ``{obj_id: {R, t, K, image, coords, mask_visib, mask}}`` (each with leading M),
         rows in ascending obj_id order."""
         ids = sorted(per_object)
-        keys = ("R", "t", "K", "image", "coords", "mask_visib", "mask")
         return cls(torch.tensor(ids, dtype=torch.long),
-                   *(torch.stack([torch.as_tensor(per_object[i][k]).float() for i in ids]) for k in keys))
+                   *(torch.stack([torch.as_tensor(per_object[i][k]).float() for i in ids]) for k in _BANK_FIELDS))
 
     def features(self, obj_index: torch.Tensor, feature: str = "pe", n_freqs: int = 5) -> torch.Tensor:
         """``F_r`` of the samples' objects: obj_index (B,) -> (B,M,C_g+5,64,64)."""

@@ -123,6 +123,11 @@ class SurfaceColors:
             tris[int(o)] = m["faces"]
         return cls(verts, cols, tris)
 
+    def add_to(self, render_out: dict, obj_ids) -> dict:
+        """A render output (``coords``, ``mask``, ...) with ``color`` added: what the network's
+        render function returns for feature 'rgb'."""
+        return dict(render_out, color=self.lookup(obj_ids, render_out["coords"], render_out["mask"]))
+
     def lookup(self, obj_ids, coords: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
         """Colours of coordinate images.
 
