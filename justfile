@@ -62,6 +62,10 @@ ablation NAME *ARGS:
 ablation-table *NAMES:
     {{python}} bench/ablations.py table {{NAMES}}
 
+# accuracy at several checkpoints of a run: just learning-curve runs/bench/train/snapshots --out runs/bench/curve
+learning-curve *ARGS:
+    {{python}} bench/learning_curve.py {{ARGS}}
+
 # feature quality of a checkpoint's G_q (coordinate error in mm, mask IoU): just eval-features --checkpoint CKPT --dataset DIR
 eval-features *ARGS:
     {{python}} -m mrpe_dr.eval_features {{ARGS}}

@@ -15,7 +15,8 @@ Reproducibility and resume: the data order is a pure function of ``(seed, epoch)
 augmentation of ``(seed, epoch, index)`` or ``(seed, step)``, so ``resume`` from the atomic
 checkpoint ``<out>/last.pt`` (model, optimizer, scheduler, step) continues exactly where an
 uninterrupted run would be. Outputs in ``out``: ``config.yaml``, ``log.jsonl`` (one line per
-logged step), ``loss.png``, ``last.pt``.
+logged step), ``loss.png``, ``last.pt`` and, with ``snapshot_every``, the weights at every that
+many steps in ``snapshots/`` (for learning curves).
 
 Scale-out: under ``torchrun`` (``WORLD_SIZE > 1``) the model is wrapped in
 DistributedDataParallel (gloo on CPU, nccl on CUDA); each rank takes its own slice of every
@@ -143,6 +144,9 @@ class TrainConfig:
     """Steps between log lines."""
     ckpt_every: int = field(default=100, metadata={"min": 1})
     """Steps between checkpoints."""
+    snapshot_every: int = field(default=0, metadata={"min": 0})
+    """Also keep the weights (no optimiser state) every this many steps as
+    <out>/snapshots/step_NNNNNN.pt, for learning curves (bench/learning_curve.py); 0: off."""
     resume: bool = True
     """Continue from <out>/last.pt when it exists."""
     progress: bool = True
@@ -331,7 +335,11 @@ class Trainer:
                 out = self.colors.add_to(out, obj_ids.cpu())
             return {k: v.to(self.device) for k, v in out.items()}
 
-    def state(self) -> dict:
+    def state(self, weights_only: bool = False) -> dict:
+        """The checkpoint: everything the estimator needs, and (unless ``weights_only``) the
+        optimiser and scheduler state that ``resume`` needs."""
+        if weights_only:
+            return {k: v for k, v in self.state().items() if k not in ("optimizer", "scheduler")}
         return {"model": self.model.state_dict(), "model_config": to_dict(self.cfg.model),
                 "obj_ids": list(self.obj_ids), "n_freqs": self.cfg.model.extractor.n_freqs,
                 "feature": self.cfg.model.extractor.feature, "refs_dir": self.refs_dir,
@@ -423,6 +431,9 @@ class Trainer:
                 if self.step % cfg.ckpt_every == 0 or self.step == cfg.optim.steps:
                     save_checkpoint(ck_path, self.state())
                     _plot(self.out)
+                if cfg.snapshot_every and self.step % cfg.snapshot_every == 0:
+                    save_checkpoint(self.out / "snapshots" / f"step_{self.step:06d}.pt",
+                                    self.state(weights_only=True))
         if bar is not None:
             bar.close()
         if self.distributed:

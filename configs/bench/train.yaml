@@ -21,3 +21,4 @@ optim:
 seed: 0
 log_every: 10
 ckpt_every: 100
+snapshot_every: 500  # weights every 500 steps in train/snapshots, for `just learning-curve`

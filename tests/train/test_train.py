@@ -73,7 +73,7 @@ class _Kill(Exception):
 
 def test_resume_after_kill_matches_uninterrupted(train_ds, train_refs, tmp_path, monkeypatch):
     extra = ["optim.steps=6", "optim.batch_size=3", "ckpt_every=3", "log_every=1",
-             "aug.occlusion_prob=1.0"]
+             "aug.occlusion_prob=1.0", "snapshot_every=2"]
     torch.manual_seed(123)
     full = Trainer(_cfg(train_ds, train_refs, tmp_path / "full", extra))
     full.run()
@@ -100,6 +100,17 @@ def test_resume_after_kill_matches_uninterrupted(train_ds, train_refs, tmp_path,
     assert [int(__import__("json").loads(l)["step"]) for l in lines] == [1, 2, 3, 4, 5, 6]
     assert (tmp_path / "killed" / "loss.png").exists()
     assert (tmp_path / "killed" / "config.yaml").exists()
+    # snapshots: weights only, at every 2 steps; the last one is the final model
+    snaps = sorted(p.name for p in (tmp_path / "full" / "snapshots").iterdir())
+    assert snaps == ["step_000002.pt", "step_000004.pt", "step_000006.pt"]
+    from mrpe_dr.checkpoint import load_checkpoint
+    snap = load_checkpoint(tmp_path / "full" / "snapshots" / "step_000006.pt")
+    assert snap["step"] == 6 and "optimizer" not in snap and "scheduler" not in snap
+    for k, v in snap["model"].items():
+        assert torch.equal(v, ref[k]), k
+    early = load_checkpoint(tmp_path / "full" / "snapshots" / "step_000002.pt")
+    assert early["step"] == 2
+    assert any(not torch.equal(v, ref[k]) for k, v in early["model"].items())
 
 
 _DDP_SCRIPT = r"""

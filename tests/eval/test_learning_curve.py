@@ -1,0 +1,85 @@
+"""bench/learning_curve.py: every checkpoint evaluated once per scene, rows that match the
+evaluations' own metrics, reuse on rerun, clear errors."""
+
+import importlib.util
+import json
+from pathlib import Path
+
+import torch
+
+REPO = Path(__file__).resolve().parents[2]
+_spec = importlib.util.spec_from_file_location("learning_curve", REPO / "bench" / "learning_curve.py")
+lc = importlib.util.module_from_spec(_spec)
+_spec.loader.exec_module(lc)
+
+
+def _later_checkpoint(src: Path, dst: Path, step: int) -> Path:
+    ck = torch.load(src, weights_only=False)
+    ck["step"] = step
+    g = torch.Generator().manual_seed(step)
+    for k, v in ck["model"].items():
+        if v.is_floating_point() and v.ndim > 1:
+            v.add_(0.05 * torch.randn(v.shape, generator=g))
+    torch.save(ck, dst)
+    return dst
+
+
+def test_curve_of_two_checkpoints(tiny_ds, tiny_ckpt, tmp_path, capsys):
+    snaps = tmp_path / "snapshots"
+    snaps.mkdir()
+    a = _later_checkpoint(tiny_ckpt, snaps / "step_000000.pt", 0)
+    b = _later_checkpoint(tiny_ckpt, snaps / "step_000005.pt", 5)
+    out = tmp_path / "curve"
+    argv = [str(snaps), "--out", str(out), "--dataset", tiny_ds["root"], "--scenes", "1", "2",
+            "--feature-items", "4"]
+    assert lc.main(argv) == 0
+    rows = json.loads((out / "curve.json").read_text())
+    assert [r["step"] for r in rows] == [0, 5]
+    for r in rows:
+        d = out / f"step_{r['step']:06d}"
+        for s in (1, 2):
+            m = json.loads((d / f"eval_s{s}" / "metrics.json").read_text())
+            assert m["checkpoint"].endswith(f"step_{r['step']:06d}.pt")
+            assert r[f"add_0.1d_s{s}"] == 100 * m["add_s_0.1d"]
+            assert r[f"auc_s{s}"] == 100 * m["add_s_auc"]
+            assert 0 <= r[f"auc_s{s}"] <= 100
+        f = json.loads((d / "features" / "features.json").read_text())
+        assert f["step"] == r["step"] and f["all"]["n"] == 4
+        assert r["coord_err_pct_d"] == f["all"]["coord_err_rel"]
+    # scene 1 has 3 images with 5 targets, scene 2 one image with 3: the scenes were split
+    n1 = json.loads((out / "step_000000" / "eval_s1" / "metrics.json").read_text())["num_targets"]
+    n2 = json.loads((out / "step_000000" / "eval_s2" / "metrics.json").read_text())["num_targets"]
+    assert (n1, n2) == (5, 3)
+    # the two checkpoints gave different poses
+    res = [(out / f"step_{s:06d}" / "eval_s1" / "results.csv").read_text() for s in (0, 5)]
+    assert res[0] != res[1]
+    assert (out / "curve.png").stat().st_size > 1000
+    assert "| 5 |" in (out / "curve.md").read_text()
+
+    # a rerun with one more (duplicate-step) checkpoint reuses every evaluation
+    stamp = (out / "step_000005" / "eval_s2" / "metrics.json").stat().st_mtime_ns
+    capsys.readouterr()
+    dup = tmp_path / "last.pt"
+    dup.write_bytes(b.read_bytes())
+    assert lc.main(argv + [str(dup)]) == 0
+    text = capsys.readouterr().out
+    assert "=== step" not in text and "skipping" in text
+    assert (out / "step_000005" / "eval_s2" / "metrics.json").stat().st_mtime_ns == stamp
+    assert a.exists()
+
+
+def test_format_table_by_hand():
+    rows = [{"step": 500, "add_0.1d_s1": 12.5, "auc_s1": 40.0, "ar_s1": None,
+             "coord_err_pct_d": 33.333, "px_within_0.1d": 2.0, "iou_visib": 70.0}]
+    t = lc.format_table(rows, [1]).splitlines()
+    assert t[0] == ("| step | scene 1 ADD(-S) 0.1d | scene 1 AUC | scene 1 AR | coord err (% d) | "
+                    "px within 0.1 d (%) | IoU modal (%) |")
+    assert t[2] == "| 500 | 12.5 | 40.0 | - | 33.3 | 2.0 | 70.0 |"
+
+
+def test_missing_checkpoint_is_a_clear_error(tmp_path, capsys):
+    assert lc.main([str(tmp_path / "nope.pt"), "--out", str(tmp_path / "o")]) == 2
+    assert "nope.pt: no such checkpoint file or folder" in capsys.readouterr().err
+    (tmp_path / "empty").mkdir()
+    assert lc.main([str(tmp_path / "empty"), "--out", str(tmp_path / "o")]) == 2
+    assert "no *.pt checkpoint" in capsys.readouterr().err
