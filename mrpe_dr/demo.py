@@ -6,8 +6,8 @@
    an LM-like and an LM-O-like test scene, 640x480, Mitsuba path tracer);
 2. ``render-refs``: M=4 offline references per object (FPS over the training rotations);
 3. ``train``: the CPU default network with the demo schedule (``configs/demo/train.yaml``);
-4. ``eval``: MRPE on the LM-like scene and the LM-O-like scene, and the PnP baseline on the
-   LM-like scene, with ground-truth boxes;
+4. ``eval``: MRPE and the PnP baseline on the LM-like scene and on the LM-O-like scene, with
+   ground-truth boxes;
 5. prints the metrics table and where ``report.md`` and the overlay pictures are.
 
 Every stage resumes: rerunning the demo after an interruption continues where it stopped (the
@@ -73,7 +73,8 @@ def main(argv=None) -> int:
     ckpt = out / "train" / "last.pt"
     runs = [("MRPE, LM-like", "eval_lm", ["scene_ids=[1]"]),
             ("MRPE, LM-O-like", "eval_lmo", ["scene_ids=[2]"]),
-            ("PnP baseline, LM-like", "eval_lm_pnp", ["scene_ids=[1]", "method=pnp"])]
+            ("PnP baseline, LM-like", "eval_lm_pnp", ["scene_ids=[1]", "method=pnp"]),
+            ("PnP baseline, LM-O-like", "eval_lmo_pnp", ["scene_ids=[2]", "method=pnp"])]
     for name, sub, extra in runs:
         times[sub] = _stage(f"eval ({name})", ev.main, [
             "--config", "configs/eval.yaml", "--dataset", str(data), "--split", "test",
