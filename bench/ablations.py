@@ -28,6 +28,8 @@ from pathlib import Path
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+from mrpe_dr.demo import eval_argv  # noqa: E402
 DATA = "data/demo"
 ABL = Path("runs/ablations")
 BASE = Path("runs/demo")
@@ -54,9 +56,7 @@ def run(name: str, overrides: list[str]) -> None:
     out = ABL / name
     _py("-m", "mrpe_dr.train", "--config", str(cfg.relative_to(ROOT)), f"out={out}", *overrides)
     for s in (1, 2):
-        _py("-m", "mrpe_dr.eval", "--config", "configs/eval.yaml", "--dataset", DATA, "--split", "test",
-            "--checkpoint", str(out / "last.pt"), "--out", f"{out}_eval_s{s}", f"scene_ids=[{s}]",
-            "vsd=false")
+        _py("-m", "mrpe_dr.eval", *eval_argv(DATA, out / "last.pt", f"{out}_eval_s{s}", s))
     _py("-m", "mrpe_dr.eval_features", "--checkpoint", str(out / "last.pt"), "--dataset", DATA,
         "--out", f"{out}_features")
 

@@ -125,6 +125,7 @@ def main(argv: list[str] | None = None) -> int:
     from mrpe_dr import eval as ev
     from mrpe_dr import eval_features
     from mrpe_dr.checkpoint import CheckpointError, load_checkpoint
+    from mrpe_dr.demo import eval_argv
     from mrpe_dr.fsio import atomic_write_text
     from mrpe_dr.viz import save_png
 
@@ -154,10 +155,8 @@ def main(argv: list[str] | None = None) -> int:
             if (eo / "metrics.json").exists():
                 continue
             print(f"\n=== step {step}: eval scene {s} ({ck})", flush=True)
-            rc = ev.main(["--config", str(ROOT / "configs/eval.yaml"), "--dataset", dataset,
-                          "--split", a.split, "--checkpoint", str(ck), "--out", str(eo),
-                          f"scene_ids=[{s}]", "vsd=false", f"max_images={a.max_images}",
-                          "n_overlays=2"])
+            rc = ev.main(eval_argv(dataset, ck, eo, s, f"max_images={a.max_images}", "n_overlays=2",
+                                   split=a.split, config=ROOT / "configs/eval.yaml"))
             if rc:
                 return rc
         if a.feature_items and not (d / "features" / "features.json").exists():

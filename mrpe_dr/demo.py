@@ -23,7 +23,18 @@ import sys
 import time
 from pathlib import Path
 
-__all__ = ["main"]
+__all__ = ["eval_argv", "main"]
+
+
+def eval_argv(dataset, checkpoint, out, scene: int, *extra: str, vsd: bool = False,
+              split: str = "test", config="configs/eval.yaml") -> list[str]:
+    """Arguments of ``python -m mrpe_dr.eval`` for the demo's evaluation of one test scene:
+    ground-truth boxes, VSD off unless ``vsd``; ``extra`` are more
+    ``key=value`` overrides (e.g. ``method=pnp``). Shared by the demo, the ablations and the
+    learning curves, so that their numbers are comparable."""
+    return ["--config", str(config), "--dataset", str(dataset), "--split", split,
+            "--checkpoint", str(checkpoint), "--out", str(out), f"scene_ids=[{int(scene)}]",
+            f"vsd={'true' if vsd else 'false'}", *extra]
 
 
 def _stage(name: str, fn, argv: list[str]) -> float:
@@ -71,17 +82,16 @@ def main(argv=None) -> int:
           f"data.refs={out / 'refs'}"] + ([f"optim.steps={a.train_steps}"] if a.train_steps else [])
     times["train"] = _stage("train", train.main, tr)
     ckpt = out / "train" / "last.pt"
-    runs = [("MRPE, LM-like", "eval_lm", ["scene_ids=[1]"]),
-            ("MRPE, LM-O-like", "eval_lmo", ["scene_ids=[2]"]),
-            ("PnP baseline, LM-like", "eval_lm_pnp", ["scene_ids=[1]", "method=pnp"]),
-            ("PnP baseline, LM-O-like", "eval_lmo_pnp", ["scene_ids=[2]", "method=pnp"])]
-    for name, sub, extra in runs:
-        times[sub] = _stage(f"eval ({name})", ev.main, [
-            "--config", "configs/eval.yaml", "--dataset", str(data), "--split", "test",
-            "--checkpoint", str(ckpt), "--out", str(out / sub), f"vsd={'true' if a.vsd else 'false'}"] + extra)
+    runs = [("MRPE, LM-like", "eval_lm", 1, []),
+            ("MRPE, LM-O-like", "eval_lmo", 2, []),
+            ("PnP baseline, LM-like", "eval_lm_pnp", 1, ["method=pnp"]),
+            ("PnP baseline, LM-O-like", "eval_lmo_pnp", 2, ["method=pnp"])]
+    for name, sub, scene, extra in runs:
+        times[sub] = _stage(f"eval ({name})", ev.main,
+                            eval_argv(data, ckpt, out / sub, scene, *extra, vsd=a.vsd))
     print("\n| run | ADD(-S) 0.02d | 0.05d | 0.1d | AUC | AR | AR_VSD | AR_MSSD | AR_MSPD | ms/object |")
     print("|---|---|---|---|---|---|---|---|---|---|")
-    for name, sub, _ in runs:
+    for name, sub, _, _ in runs:
         m = json.loads((out / sub / "metrics.json").read_text())
         print(_row(name, m))
     m = json.loads((out / "eval_lm" / "metrics.json").read_text())
@@ -89,7 +99,7 @@ def main(argv=None) -> int:
         print("\nstages (ADD(-S) 0.1d, LM-like): " + ", ".join(f"{k} {100 * v:.1f}" for k, v in m["stages"].items()))
     print("\nwall time: " + ", ".join(f"{k} {v / 60:.1f} min" for k, v in times.items())
           + f"; total {sum(times.values()) / 60:.1f} min")
-    for _, sub, _ in runs:
+    for _, sub, _, _ in runs:
         print(f"report: {out / sub / 'report.md'}   overlays: {out / sub / 'overlays.png'}")
     print(f"training curves: {out / 'train' / 'loss.png'}")
     return 0

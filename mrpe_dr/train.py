@@ -338,13 +338,13 @@ class Trainer:
     def state(self, weights_only: bool = False) -> dict:
         """The checkpoint: everything the estimator needs, and (unless ``weights_only``) the
         optimiser and scheduler state that ``resume`` needs."""
-        if weights_only:
-            return {k: v for k, v in self.state().items() if k not in ("optimizer", "scheduler")}
-        return {"model": self.model.state_dict(), "model_config": to_dict(self.cfg.model),
-                "obj_ids": list(self.obj_ids), "n_freqs": self.cfg.model.extractor.n_freqs,
-                "feature": self.cfg.model.extractor.feature, "refs_dir": self.refs_dir,
-                "dataset": self.cfg.data.dataset, "config": to_dict(self.cfg), "step": self.step,
-                "optimizer": self.opt.state_dict(), "scheduler": self.sched.state_dict()}
+        st = {"model": self.model.state_dict(), "model_config": to_dict(self.cfg.model),
+              "obj_ids": list(self.obj_ids), "n_freqs": self.cfg.model.extractor.n_freqs,
+              "feature": self.cfg.model.extractor.feature, "refs_dir": self.refs_dir,
+              "dataset": self.cfg.data.dataset, "config": to_dict(self.cfg), "step": self.step}
+        if not weights_only:
+            st.update(optimizer=self.opt.state_dict(), scheduler=self.sched.state_dict())
+        return st
 
     def load(self, path) -> None:
         ck = load_checkpoint(path, map_location=self.device)
