@@ -1,5 +1,5 @@
-# Benchmark dataset (bench-lm / bench-lmo): the 21 YCB-Video meshes (../shared/data/ycbv_models), 2000 train_pbr images,
-# 100 LM-like + 100 LM-O-like test images, 640x480, 4 spp (~21 min on 2 cores).
+# Benchmark dataset (bench-ycbv): the 21 YCB-Video meshes (../shared/data/ycbv_models), 2000 train_pbr images,
+# 105 LM-like + 100 LM-O-like test images, 640x480, 4 spp (~35 min on 2 cores, 1.05 images/s).
 out_dir: data/bench_ycbv
 seed: 1
 objects: ycbv

@@ -1,4 +1,6 @@
-# Benchmark training: the CPU default network, 5000 steps of batch 16 (~1.9 h on 2 cores).
+# Benchmark training: the CPU default network, 4000 steps of batch 16 (~1.75 h on 2 cores).
+# 4000, not bench-lm's 5000: with the YCB-V meshes a step takes ~1.55 s (1.30 s on the procedural
+# objects), so 5000 steps would take ~2.15 h, over the 2-hour budget of a benchmark run.
 out: runs/bench_ycbv/train
 data:
   dataset: data/bench_ycbv
@@ -15,7 +17,7 @@ model:
   n_iters_test: 4
 optim:
   lr: 4.0e-4
-  steps: 5000
+  steps: 4000
   batch_size: 16
   warmup_steps: 100
 seed: 0
