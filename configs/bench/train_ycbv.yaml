@@ -1,6 +1,7 @@
-# Benchmark training: the CPU default network, 4000 steps of batch 16 (~1.75 h on 2 cores).
-# 4000, not bench-lm's 5000: with the YCB-V meshes a step takes ~1.55 s (1.30 s on the procedural
-# objects), so 5000 steps would take ~2.15 h, over the 2-hour budget of a benchmark run.
+# Benchmark training: the CPU default network, 4000 steps of batch 16 (~1.9 h on 2 cores: 1.73 s
+# of wall time per step measured, 2026-12-15). 4000, not bench-lm's 5000: with the YCB-V meshes a
+# step takes longer than on the procedural objects (1.30 s), so 5000 steps would take ~2.4 h, over
+# the 2-hour budget of a benchmark run.
 out: runs/bench_ycbv/train
 data:
   dataset: data/bench_ycbv
