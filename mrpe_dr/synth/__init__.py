@@ -5,8 +5,9 @@
 - :mod:`mrpe_dr.synth.mesh_import`: obj/ply/glb/stl meshes -> BOP ``models/``
   (:func:`import_meshes`, :class:`MeshSpec`), the YCB-V meshes of the shared data
   (:func:`ycbv_specs`) and the symmetry measurement helpers.
-- :mod:`mrpe_dr.synth.generate` (scene generation) is imported on its own; it is not re-exported
-  here, so importing this package stays light.
+- :mod:`mrpe_dr.synth.generate` (scene generation; its code lives in ``config``, ``objects``,
+  ``appearance``, ``layout``, ``scene``, ``annotate`` and ``engine``) is imported on its own; it is
+  not re-exported here, so importing this package stays light.
 
 Units: metres in memory, mm on disk; symmetries in BOP models_info form (translations in mm).
 """
