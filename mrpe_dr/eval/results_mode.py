@@ -1,0 +1,60 @@
+"""Results mode: read any method's BOP19 results CSV, keep the rows that can be scored (targets
+with a rotation), copy them to ``out/results.csv`` and take the timings from its time column."""
+
+from __future__ import annotations
+
+import json
+import os
+from collections import Counter
+
+import numpy as np
+
+from ..config import save_resolved
+from ..data import bop
+from ..fsio import atomic_write_text
+from .config import EvalConfig
+from .data import _is_rotation
+
+
+def score_results_file(cfg: EvalConfig, split: dict, out, skipped: Counter,
+                       skipped_detail: list, notes: list):
+    """The rows of ``cfg.results`` to score and the timing summary of its time column; skipped
+    rows are counted in ``skipped`` and described in ``skipped_detail``."""
+    timing = {"time_per_image_s": None, "time_per_object_s": None, "timings": {},
+              "timings_per_image_ms": {}, "timings_per_object_id": {}}
+    save_resolved(cfg, out)
+    rows, errors = bop.load_results_csv(cfg.results)
+    if errors:
+        skipped["malformed_row"] += len(errors)
+        skipped_detail += errors
+    tgt_keys = {(t["scene_id"], t["im_id"], t["obj_id"]) for t in split["targets"]}
+    kept = []
+    for r in rows:
+        if (r["scene_id"], r["im_id"], r["obj_id"]) not in tgt_keys:
+            skipped["row_not_a_target"] += 1
+        elif not _is_rotation(r["R"]):
+            skipped["invalid_rotation"] += 1
+            skipped_detail.append(f"{cfg.results}: scene {r['scene_id']} im {r['im_id']} "
+                                  f"obj {r['obj_id']}: R is not a rotation matrix")
+        else:
+            kept.append(r)
+    if skipped["row_not_a_target"]:
+        notes.append(f"{skipped['row_not_a_target']} row(s) are not targets of the evaluated "
+                     f"images/objects and are ignored (as BOP does)")
+    rows = kept
+    dst = out / "results.csv"
+    if not (dst.exists() and os.path.samefile(dst, cfg.results)):
+        bop.save_results_csv(dst, rows)
+    atomic_write_text(out / "run.json", json.dumps({"mode": "results", "results":
+                                               os.path.abspath(cfg.results)}, indent=1) + "\n")
+    im_time = {}
+    im_n = Counter()
+    for r in rows:
+        im_time.setdefault((r["scene_id"], r["im_id"]), r["time"])
+        im_n[(r["scene_id"], r["im_id"])] += 1
+    tv = {k: v for k, v in im_time.items() if v >= 0}
+    timing["num_images"] = len(split["images"])
+    if tv:
+        timing["time_per_image_s"] = float(np.mean(list(tv.values())))
+        timing["time_per_object_s"] = float(sum(tv.values()) / sum(im_n[k] for k in tv))
+    return rows, timing

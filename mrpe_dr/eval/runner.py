@@ -1,0 +1,109 @@
+"""The evaluation of one config: model mode or results mode, then scoring, overlays, report."""
+
+from __future__ import annotations
+
+import json
+from collections import Counter
+from pathlib import Path
+
+from ..data import bop
+from ..fsio import atomic_write_text
+from .config import METRIC_KEYS, EvalConfig, EvalError
+from .data import (_cameras, _gts_mm, _image_width, _render_depth_fn, _rows_mm, load_split,
+                   metric_models)
+from .model_run import _run_model, _timing_summary
+from .overlays import _overlays
+from .report import _json_safe, _write_report
+from .results_mode import score_results_file
+
+
+def run(cfg: EvalConfig) -> dict:
+    """Run the evaluation of ``cfg`` (module docstring); returns the metrics dict."""
+    from ..metrics.scores import add_s_recall, evaluate_split
+
+    if not cfg.out:
+        raise EvalError("key 'out' is required (the output folder)")
+    if not cfg.checkpoint and not cfg.results:
+        raise EvalError("give 'checkpoint' (run the model) or 'results' (score a CSV)")
+    out = Path(cfg.out)
+    if cfg.results and (out / "progress.jsonl").exists():
+        raise EvalError(f"{out} holds the results of a model run (progress.jsonl); scoring "
+                        f"{cfg.results} there would replace its results.csv: choose another "
+                        f"out=...")
+    out.mkdir(parents=True, exist_ok=True)
+    split = load_split(cfg)
+    notes = list(split["notes"])
+    skipped: Counter = Counter()
+    skipped_detail: list[str] = []
+    models, meshes = metric_models(cfg.dataset, split["obj_ids"], cfg.max_sym_disc_step)
+
+    renderer = None
+
+    def metric_renderer():
+        nonlocal renderer
+        if renderer is None:
+            from ..render import FeatureRenderer
+
+            renderer = FeatureRenderer(meshes, variant=cfg.variant) if meshes else None
+        return renderer
+
+    stage_names: list[str] = []
+    timing = {"time_per_image_s": None, "time_per_object_s": None, "timings": {},
+              "timings_per_image_ms": {}, "timings_per_object_id": {}}
+    if cfg.checkpoint:
+        est, boxes, stage_names, recs, _ = _run_model(cfg, split, out, skipped, notes)
+        if not est.mesh_less:
+            renderer = est.renderer  # the dataset meshes of the evaluated objects
+        method = cfg.method
+        rows, errors = bop.load_results_csv(out / "results.csv")
+        if errors:
+            skipped["malformed_row"] += len(errors)
+            skipped_detail += errors
+        timing = _timing_summary(recs, est.stage_names() + [f"render_{k}" for k in
+                                                            range(1, cfg.n_iters + 1)])
+        timing["num_images"] = len(recs)
+        notes.append("time = pose estimation of the whole image (crops, network, renders"
+                     + (", PnP" if method == "pnp" else "") + "); image loading and the detector "
+                     "are not included")
+    else:
+        method, boxes = "results", "n/a (results mode: the boxes of the method that wrote the CSV)"
+        rows, timing = score_results_file(cfg, split, out, skipped, skipped_detail, notes)
+    # ---- scoring
+    want_vsd = bool(cfg.vsd)
+    if not cfg.vsd:
+        notes.append("VSD off (vsd=false): ar is the mean of ar_mssd and ar_mspd")
+    cameras, has_depth = _cameras(cfg, split, want_vsd, notes)
+    rend = metric_renderer() if has_depth else None
+    gts_mm = _gts_mm(split["gts"])
+    width = _image_width(cfg, split)
+    res = evaluate_split(split["targets"], gts_mm, _rows_mm(rows), models, cameras, width,
+                         _render_depth_fn(rend) if rend is not None else None,
+                         vsd_delta=cfg.vsd_delta)
+    # without depth (or vsd=false) our own note above says why VSD is missing
+    notes += [n for n in res["notes"] if has_depth or not n.startswith("VSD not computed")]
+    # ---- stages: ADD(-S) 0.1d of the intermediate poses
+    stages = {}
+    for n in stage_names:
+        srows, _ = bop.load_results_csv(out / "stages" / f"{n}.csv")
+        stages[n] = add_s_recall(split["targets"], gts_mm, _rows_mm(srows), models)["add_s_0.1d"]
+    if method == "pnp":
+        stages["pnp"] = res["add_s_0.1d"]
+    metrics = {k: res[k] for k in METRIC_KEYS}
+    metrics.update(timing)
+    metrics.update(boxes=boxes, method=method, skipped=dict(sorted(skipped.items())),
+                   stages=stages, dataset=cfg.dataset, split=cfg.split,
+                   checkpoint=cfg.checkpoint or None, results_file=cfg.results or None,
+                   per_object={str(o): {k: po[k] for k in METRIC_KEYS if k in po}
+                               for o, po in res.get("per_object", {}).items()})
+    # ---- overlays (the final rows), report
+    overlay_paths = []
+    if cfg.n_overlays and split["images"]:
+        r_ov = metric_renderer()
+        if r_ov is not None:
+            overlay_paths = _overlays(cfg, split, rows, r_ov, out, notes)
+    metrics["notes"] = notes
+    metrics["skipped_details"] = skipped_detail[:100]
+    atomic_write_text(out / "metrics.json", json.dumps(_json_safe(metrics), indent=1) + "\n")
+    _write_report(out / "report.md", metrics, cfg, overlay_paths, skipped_detail)
+    return metrics
+
