@@ -772,6 +772,8 @@ def load_scene_gt(path) -> dict[int, list[dict]]:
                                integer=True)
             d["cam_R_m2c"] = _vec(_get(e, "cam_R_m2c", path, where), 9, path, where, "cam_R_m2c",
                                   "3x3 row-major").reshape(3, 3)
+            from .validate import check_rotation  # a scaled or zero matrix is not a pose
+            check_rotation(d["cam_R_m2c"], path, where, "cam_R_m2c")
             d["cam_t_m2c"] = _vec(_get(e, "cam_t_m2c", path, where), 3, path, where, "cam_t_m2c",
                                   "mm") / MM_PER_M
             lst.append(d)

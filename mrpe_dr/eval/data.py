@@ -171,9 +171,11 @@ def _rows_mm(rows):
 
 
 def _is_rotation(R) -> bool:
-    R = np.asarray(R, np.float64)
-    return (R.shape == (3, 3) and np.abs(R @ R.T - np.eye(3)).max() < 1e-3
-            and np.linalg.det(R) > 0)
+    """Whether ``R`` is scored as a rotation: as bop_toolkit, float noise in the orthonormality
+    is accepted (:mod:`mrpe_dr.data.validate`)."""
+    from ..data.validate import rotation_problem
+
+    return rotation_problem(R) is None
 
 
 
@@ -211,8 +213,13 @@ def _cameras(cfg, split, want_depth: bool, notes: list):
 
 
 def _render_depth_fn(renderer):
+    """``render_depth`` for VSD. A rotation with float noise (scored as it is, as bop_toolkit
+    does) is rendered with its nearest rotation, which the rigid renderer needs; at the noise of
+    the BOP ground truth (1e-2) the depth differs by less than 1 % of the object radius."""
+    from ..data.validate import nearest_rotation
+
     def render_depth(obj_id, R, t_mm, K, H, W):
-        r = renderer.render([int(obj_id)], np.asarray(R, np.float64).reshape(1, 3, 3),
+        r = renderer.render([int(obj_id)], nearest_rotation(R).reshape(1, 3, 3),
                             np.asarray(t_mm, np.float64).reshape(1, 3) / MM,
                             np.asarray(K, np.float64), int(H), int(W))
         return r["depth"][0, 0].numpy().astype(np.float64) * MM

@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 
 from ..data import bop
+from ..data.validate import nearest_rotation
 from .config import MM
 from .data import _im_targets, _is_rotation, _rows_mm, _valid_gt_ids
 
@@ -50,8 +51,8 @@ def _overlays(cfg, split, rows, renderer, out: Path, notes: list) -> list[Path]:
                    if gts[g]["obj_id"] in rend_ids]
         est_list = [e for e in by_im.get((s, i), []) if e["obj_id"] in rend_ids
                     and _is_rotation(e["R"])]
-        items = [(g["obj_id"], g["R"], g["t"], "gt") for g in gt_list]
-        items += [(e["obj_id"], e["R"], e["t"] / MM, "est") for e in est_list]
+        items = [(g["obj_id"], nearest_rotation(g["R"]), g["t"], "gt") for g in gt_list]
+        items += [(e["obj_id"], nearest_rotation(e["R"]), e["t"] / MM, "est") for e in est_list]
         img = rgb.copy()
         if items:
             r = renderer.render([o for o, *_ in items], np.stack([it[1] for it in items]),

@@ -13,7 +13,7 @@ from ..config import save_resolved
 from ..data import bop
 from ..fsio import atomic_write_text
 from .config import EvalConfig
-from .data import _is_rotation
+from ..data.validate import NOISE_TOL, orthonormality_error, rotation_problem
 
 
 def score_results_file(cfg: EvalConfig, split: dict, out, skipped: Counter,
@@ -29,15 +29,29 @@ def score_results_file(cfg: EvalConfig, split: dict, out, skipped: Counter,
         skipped_detail += errors
     tgt_keys = {(t["scene_id"], t["im_id"], t["obj_id"]) for t in split["targets"]}
     kept = []
+    noisy, worst = 0, 0.0
     for r in rows:
         if (r["scene_id"], r["im_id"], r["obj_id"]) not in tgt_keys:
             skipped["row_not_a_target"] += 1
-        elif not _is_rotation(r["R"]):
+            continue
+        why = rotation_problem(r["R"])
+        if why is not None:
             skipped["invalid_rotation"] += 1
             skipped_detail.append(f"{cfg.results}: scene {r['scene_id']} im {r['im_id']} "
-                                  f"obj {r['obj_id']}: R is not a rotation matrix")
-        else:
-            kept.append(r)
+                                  f"obj {r['obj_id']}: field 'R': {why}")
+            continue
+        err = orthonormality_error(r["R"])
+        if err > NOISE_TOL:
+            noisy += 1
+            worst = max(worst, err)
+        kept.append(r)
+    if noisy:
+        notes.append(f"{noisy} row(s) have rotations orthonormal only to {worst:.2g} (max |R R^T "
+                     f"- I| > {NOISE_TOL}); they are scored as they are, as bop_toolkit does (the "
+                     f"official BOP ground truth is orthonormal to ~1e-2)")
+    if skipped["invalid_rotation"]:
+        notes.append(f"{skipped['invalid_rotation']} row(s) have an R that is not a rotation "
+                     f"matrix (see Skipped) and count as misses")
     if skipped["row_not_a_target"]:
         notes.append(f"{skipped['row_not_a_target']} row(s) are not targets of the evaluated "
                      f"images/objects and are ignored (as BOP does)")

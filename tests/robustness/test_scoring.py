@@ -1,0 +1,77 @@
+"""Results-mode scoring that used to be silently wrong (issue 16, items 1, 5, 6): the ground truth
+with BOP-like rotation noise scores AR = 1, matrices that are not rotations are counted and named,
+an unreadable / empty / semicolon CSV is an error, a GT of an object without a model is counted."""
+
+from __future__ import annotations
+
+import json
+
+import mrpe_dr  # noqa: F401
+
+import numpy as np
+import pytest
+
+from conftest import one_line_error
+from eval_testlib import N_TARGETS, gt_rows
+from mrpe_dr.data import bop
+
+AR_KEYS = ("ar", "ar_vsd", "ar_mssd", "ar_mspd", "add_s_0.1d")
+
+
+def _noisy(R, rng, level=1e-2):
+    """R plus noise such that max |R R^T - I| ~ level (the official LM-O GT: ~1e-2 max)."""
+    for _ in range(100):
+        E = rng.normal(size=(3, 3))
+        E *= level / np.abs(R @ E.T + E @ R.T).max()
+        Rn = R + E
+        err = np.abs(Rn @ Rn.T - np.eye(3)).max()
+        if 0.7 * level < err < 1.5 * level:
+            return Rn
+    raise AssertionError("could not perturb")
+
+
+def test_gt_with_bop_like_rotation_noise_scores_ar_1(tiny_ds, tmp_path, run_eval):
+    root = tiny_ds["root"]
+    rng = np.random.default_rng(0)
+    rows = gt_rows(root)
+    for r in rows:
+        r["R"] = _noisy(r["R"], rng)
+    errs = [np.abs(r["R"] @ r["R"].T - np.eye(3)).max() for r in rows]
+    assert min(errs) > 5e-3  # every row beyond the old 1e-3 cut
+    # extra rows for the same targets with matrices that are not rotations at all: rejected,
+    # counted, named (they would be misses if they were the only estimate)
+    bad = {"2R": 2 * rows[0]["R"], "zeros": np.zeros((3, 3)),
+           "reflection": rows[1]["R"] @ np.diag([1.0, 1.0, -1.0])}
+    extra = [dict(rows[k], R=R, score=0.1) for k, R in enumerate(bad.values())]
+    csv = tmp_path / "gt_noisy.csv"
+    bop.save_results_csv(csv, rows + extra)
+    out = tmp_path / "out"
+    rc, err = run_eval("--dataset", root, "--results", csv, "--out", out, "n_overlays=0",
+                       "progress=false")
+    assert rc == 0, err
+    m = json.loads((out / "metrics.json").read_text())
+    for k in AR_KEYS:
+        assert m[k] == pytest.approx(1.0), (k, m[k])
+    assert m["num_estimates"] == N_TARGETS
+    assert m["skipped"] == {"invalid_rotation": 3}
+    rep = (out / "report.md").read_text()
+    assert "invalid_rotation: 3" in rep and "det" in rep and "R R^T" in rep
+    assert any("scored as they are" in n for n in m["notes"])
+
+
+def test_scene_gt_rotation_that_is_not_a_rotation_is_an_error(tiny_ds, ds_copy, tmp_path,
+                                                               run_eval):
+    p = bop.scene_gt_path(ds_copy, "test", 1)
+    gts = bop.load_scene_gt(p)
+    for bad in (2 * gts[1][1]["cam_R_m2c"], np.zeros((3, 3))):
+        raw = json.loads(open(p).read())
+        raw["1"][1]["cam_R_m2c"] = bad.reshape(-1).tolist()
+        with open(p, "w") as f:
+            json.dump(raw, f)
+        csv = tmp_path / "gt.csv"
+        bop.save_results_csv(csv, gt_rows(tiny_ds["root"]))
+        rc, err = run_eval("--dataset", ds_copy, "--results", csv, "--out", tmp_path / "o",
+                           "n_overlays=0", "progress=false")
+        assert rc == 2
+        msg = one_line_error(err)
+        assert "scene_gt.json" in msg and "im_id 1 gt 1" in msg and "cam_R_m2c" in msg
