@@ -7,7 +7,9 @@ value outside its allowed set raises :class:`ConfigError` naming the key and whe
 outputs of a command so a run can be repeated exactly.
 
 Config classes are plain ``@dataclass`` es; a field's allowed values can be restricted with
-``field(metadata={"choices": (...)})`` or ``metadata={"min": 0}``. Nested dataclasses are nested
+``field(metadata={"choices": (...)})`` or ``metadata={"min": 0}``. Every float (and every float in
+a list or tuple) must be finite: ``nan`` and ``inf`` are refused unless the field says
+``metadata={"allow_nonfinite": True}`` (none does today). Nested dataclasses are nested
 mappings in yaml. Each field carries a one-line docstring (the string literal under it) that
 ``describe`` shows in ``--help``.
 """
@@ -17,6 +19,7 @@ from __future__ import annotations
 import ast
 import dataclasses
 import inspect
+import math
 import os
 import types
 import typing
@@ -139,8 +142,24 @@ def _coerce(value: Any, tp: Any, key: str, src: str) -> Any:
     return value
 
 
+def _non_finite(value: Any) -> Any:
+    """The first non-finite float in ``value`` (a float or a list/tuple of them), else None."""
+    if isinstance(value, float):
+        return value if not math.isfinite(value) else None
+    if isinstance(value, (list, tuple)):
+        for v in value:
+            bad = _non_finite(v)
+            if bad is not None:
+                return bad
+    return None
+
+
 def _check_meta(f: dataclasses.Field, value: Any, key: str, src: str) -> None:
     md = f.metadata or {}
+    if not md.get("allow_nonfinite", False):
+        bad = _non_finite(value)
+        if bad is not None:
+            raise ConfigError(f"{src}: key '{key}': expected a finite number, got {bad!r}")
     if "choices" in md and value not in md["choices"]:
         raise ConfigError(f"{src}: key '{key}': expected one of {list(md['choices'])}, got {value!r}")
     if value is None:
