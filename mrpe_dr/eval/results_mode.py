@@ -3,6 +3,7 @@ with a rotation), copy them to ``out/results.csv`` and take the timings from its
 
 from __future__ import annotations
 
+import codecs
 import json
 import os
 from collections import Counter
@@ -16,14 +17,41 @@ from .config import EvalConfig
 from ..data.validate import NOISE_TOL, orthonormality_error, rotation_problem
 
 
+def _check_results_file(path) -> None:
+    """Refuse what is not a BOP19 results CSV at all: a missing, empty or binary file."""
+    expected = (f"expected a BOP19 results CSV (header {bop.RESULTS_HEADER!r}, then one line "
+                f"per estimate)")
+    if not os.path.isfile(path):
+        raise bop.BopError(f"results CSV not found ({expected})", path)
+    with open(path, "rb") as f:
+        head = f.read(1 << 16)
+    if not head.strip():
+        raise bop.BopError(f"the file is empty; {expected}", path)
+    try:
+        codecs.getincrementaldecoder("utf-8")().decode(head, final=False)  # a cut char is fine
+        binary = b"\0" in head
+    except UnicodeDecodeError:
+        binary = True
+    if binary:
+        raise bop.BopError(f"not a text file (binary data); {expected}", path)
+
+
 def score_results_file(cfg: EvalConfig, split: dict, out, skipped: Counter,
                        skipped_detail: list, notes: list):
     """The rows of ``cfg.results`` to score and the timing summary of its time column; skipped
     rows are counted in ``skipped`` and described in ``skipped_detail``."""
     timing = {"time_per_image_s": None, "time_per_object_s": None, "timings": {},
               "timings_per_image_ms": {}, "timings_per_object_id": {}}
+    _check_results_file(cfg.results)
     save_resolved(cfg, out)
     rows, errors = bop.load_results_csv(cfg.results)
+    if errors and not rows:
+        raise bop.BopError(f"no valid row in {len(errors)} line(s): expected a BOP19 results CSV "
+                           f"(header {bop.RESULTS_HEADER!r}, then one line per estimate with 7 "
+                           f"comma-separated fields); first problem: "
+                           f"{errors[0].split(': ', 1)[-1]}", cfg.results)
+    if not rows:
+        notes.append(f"{cfg.results} has the header but no row: the method estimated nothing")
     if errors:
         skipped["malformed_row"] += len(errors)
         skipped_detail += errors

@@ -75,3 +75,38 @@ def test_scene_gt_rotation_that_is_not_a_rotation_is_an_error(tiny_ds, ds_copy, 
         assert rc == 2
         msg = one_line_error(err)
         assert "scene_gt.json" in msg and "im_id 1 gt 1" in msg and "cam_R_m2c" in msg
+
+
+@pytest.mark.parametrize("kind", ["empty", "blank", "binary", "semicolon", "not_utf8"])
+def test_results_csv_that_is_not_a_csv_is_an_error(tiny_ds, tmp_path, run_eval, kind):
+    root = tiny_ds["root"]
+    csv = tmp_path / "res.csv"
+    if kind == "empty":
+        csv.write_bytes(b"")
+    elif kind == "blank":
+        csv.write_text("\n  \n")
+    elif kind == "binary":
+        csv.write_bytes(bytes(range(256)) * 4)
+    elif kind == "not_utf8":
+        csv.write_bytes(b"\xff\xfe" + "scene_id,im_id".encode("utf-16-le"))
+    else:
+        bop.save_results_csv(csv, gt_rows(root))
+        csv.write_text(csv.read_text().replace(",", ";"))
+    out = tmp_path / "out"
+    rc, err = run_eval("--dataset", root, "--results", csv, "--out", out, "n_overlays=0",
+                       "vsd=false", "progress=false")
+    assert rc == 2
+    msg = one_line_error(err)
+    assert "res.csv" in msg and "expected" in msg and "BOP19 results CSV" in msg
+    assert not (out / "metrics.json").exists()
+
+
+def test_header_only_results_csv_scores_zero_with_a_note(tiny_ds, tmp_path, run_eval):
+    csv = tmp_path / "res.csv"
+    bop.save_results_csv(csv, [])
+    out = tmp_path / "out"
+    rc, err = run_eval("--dataset", tiny_ds["root"], "--results", csv, "--out", out,
+                       "n_overlays=0", "vsd=false", "progress=false")
+    assert rc == 0, err
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["ar"] == 0.0 and any("no row" in n for n in m["notes"])
