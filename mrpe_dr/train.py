@@ -16,7 +16,10 @@ augmentation of ``(seed, epoch, index)`` or ``(seed, step)``, so ``resume`` from
 checkpoint ``<out>/last.pt`` (model, optimizer, scheduler, step) continues exactly where an
 uninterrupted run would be. Outputs in ``out``: ``config.yaml``, ``log.jsonl`` (one line per
 logged step), ``loss.png``, ``last.pt`` and, with ``snapshot_every``, the weights at every that
-many steps in ``snapshots/`` (for learning curves).
+many steps in ``snapshots/`` (for learning curves). ``run.json`` is the run's identity (the
+config but for :data:`RESUMABLE_KEYS`, the digest of the dataset's annotations, the references'
+index): resuming with another one is refused, and ``.run.lock`` keeps a second trainer out of the
+folder (:mod:`mrpe_dr.runs`).
 
 Scale-out: under ``torchrun`` (``WORLD_SIZE > 1``) the model is wrapped in
 DistributedDataParallel (gloo on CPU, nccl on CUDA); each rank takes its own slice of every
@@ -26,6 +29,7 @@ global batch and renders its own F_m; rank 0 writes logs and checkpoints.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import math
 import os
@@ -40,6 +44,7 @@ import numpy as np
 import torch
 import torch.distributed as dist
 
+from . import runs
 from .checkpoint import load_checkpoint, save_checkpoint
 from .config import ConfigError, add_config_args, load_config, save_resolved, to_dict
 from .data import bop
@@ -151,6 +156,11 @@ class TrainConfig:
     """Continue from <out>/last.pt when it exists."""
     progress: bool = True
     """Show a progress bar."""
+
+
+RESUMABLE_KEYS = ("out", "resume", "progress", "threads", "device", "variant", "log_every",
+                  "ckpt_every", "snapshot_every", "optim.steps", "data.num_workers")
+"""Config keys that a resumed run may change (the rest is the run's identity, in run.json)."""
 
 
 # ----------------------------------------------------------------------------------------------
@@ -393,11 +403,51 @@ class Trainer:
                                            # Dr.Jit's threads do not survive fork()
                                            multiprocessing_context="spawn" if nw else None)
 
+    def identity(self) -> dict:
+        """What a run's checkpoint depends on (:mod:`mrpe_dr.runs`): the config without the keys
+        a resumed run may change (:data:`RESUMABLE_KEYS`), the dataset's annotations of the
+        training split and the references' index."""
+        cfg = to_dict(self.cfg)
+        for k in RESUMABLE_KEYS:
+            node = cfg
+            *parents, last = k.split(".")
+            for p in parents:
+                node = node[p]
+            node.pop(last, None)
+        refs_json = Path(self.refs_dir) / "refs.json"
+        return {"command": "train", "config": cfg, "obj_ids": list(self.obj_ids),
+                "dataset": os.path.abspath(self.cfg.data.dataset),
+                "dataset_digest": runs.dataset_digest(self.cfg.data.dataset, self.cfg.data.split),
+                "refs_sha256": runs.file_sha256(refs_json) if refs_json.is_file() else ""}
+
     def run(self) -> dict:
+        """Train (resuming from ``out/last.pt`` when ``resume``); rank 0 holds ``out/.run.lock``
+        and records the run's identity in ``out/run.json``: a resume with other inputs or
+        settings is refused."""
+        with contextlib.ExitStack() as stack:
+            if self.rank == 0:
+                runs.check_writable_dir(self.out, "out", error=ConfigError)
+                runs.claim_folder(self.out, "train", error=ConfigError)
+                stack.enter_context(runs.RunLock(self.out, ".run.lock", "train",
+                                                 error=ConfigError))
+            return self._run()
+
+    def _run(self) -> dict:
         cfg = self.cfg
         main_rank = self.rank == 0
         ck_path = self.out / "last.pt"
-        if cfg.resume and ck_path.exists():
+        resuming = cfg.resume and ck_path.exists()
+        if main_rank:
+            ident = self.identity()
+            fresh = (f"choose another out=..., or pass resume=false to start over (this "
+                     f"replaces {ck_path})")
+            if resuming:
+                try:
+                    runs.check_identity(self.out, ident, fresh, error=ConfigError)
+                except runs.RunError as e:
+                    raise ConfigError(str(e)) from None
+            runs.write_identity(self.out, ident)
+        if resuming:
             self.load(ck_path)
         if main_rank:
             save_resolved(cfg, self.out)

@@ -25,8 +25,12 @@ Outputs in ``out``:
   at 0.1 d of the medoid pose P_m and after each single-reference iteration: ``medoid, iter_1,
   ...``; for the PnP baseline ``pnp``; empty in results mode) and ``notes``.
 * ``report.md``: the same as readable tables, which boxes were used, the skipped items, notes.
-* ``config.yaml``: the resolved config; ``run.json``: the settings that identify the run (a
-  resumed run must match them).
+* ``config.yaml``: the resolved config; ``run.json``: the identity of the run (the checkpoint's
+  content hash, the digest of the dataset's annotations, the detections file's and the
+  references' hashes, the settings that change the estimates; :mod:`mrpe_dr.runs`): a resumed
+  run must match it, else it is refused with the key that differs. ``.run.lock`` keeps a second
+  eval out of the folder while one runs, and a folder holding another command's outputs (a
+  training run's ``last.pt``) is refused.
 * ``overlays/SSSSSS_IIIIII.png`` for ``n_overlays`` images (evenly spread over the target
   images): the ground truth's amodal silhouette contour in green and the estimates' in red
   (rendered with the image K at full size by :class:`mrpe_dr.render.FeatureRenderer`), object ids

@@ -9,6 +9,7 @@ from pathlib import Path
 
 from ..config import ConfigError, add_config_args, load_config
 from ..data import bop
+from ..runs import RunError
 from .config import DESCRIPTION, EvalConfig, EvalError
 from .runner import run
 
@@ -52,7 +53,7 @@ def main(argv: list[str] | None = None) -> int:
         except ValueError as e:
             raise ConfigError(f"command line: {e}") from e
         m = run(cfg)
-    except (ConfigError, EvalError, bop.BopError, CheckpointError, RefsError) as e:
+    except (ConfigError, EvalError, bop.BopError, CheckpointError, RefsError, RunError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     vsd = "n/a" if m["ar_vsd"] is None else f"{100 * m['ar_vsd']:.1f}"

@@ -12,7 +12,6 @@ import numpy as np
 
 from ..config import save_resolved
 from ..data import bop
-from ..fsio import atomic_write_text
 from .config import EvalConfig, EvalError
 from .data import _im_targets, gt_boxes, select_detections
 
@@ -54,17 +53,39 @@ def _keep_rows_of(path: Path, done: set) -> int:
     return dropped
 
 
-def _run_identity(cfg: EvalConfig, boxes: str) -> dict:
-    return {"mode": "model", "checkpoint": os.path.abspath(cfg.checkpoint), "method": cfg.method,
-            "dataset": os.path.abspath(cfg.dataset), "split": cfg.split, "boxes": boxes,
+def _run_identity(cfg: EvalConfig, boxes: str, split: dict | None = None,
+                  refs_dir: str | None = None) -> dict:
+    """What the rows of a model-mode run depend on (a resumed run must match all of it): the
+    checkpoint's content, the dataset's annotations (:func:`mrpe_dr.runs.dataset_digest`) of
+    the evaluated scenes, the detections file's content, the references' index and the config
+    keys that change the estimates."""
+    from .. import runs
+
+    scenes = sorted({s for s, _ in split["images"]}) if split is not None else None
+    refs = refs_dir or cfg.refs_dir
+    refs_json = Path(refs) / "refs.json" if refs else None
+    return {"command": "eval", "mode": "model", "checkpoint": os.path.abspath(cfg.checkpoint),
+            "checkpoint_sha256": runs.file_sha256(cfg.checkpoint),
+            "method": cfg.method, "dataset": os.path.abspath(cfg.dataset), "split": cfg.split,
+            "dataset_digest": runs.dataset_digest(cfg.dataset, cfg.split, scenes),
+            "boxes": boxes,
+            "detections_sha256": runs.file_sha256(cfg.detections) if cfg.detections else "",
             "n_iters": cfg.n_iters, "crop_scale": cfg.crop_scale, "bbox_jitter": cfg.bbox_jitter,
             "seed": cfg.seed, "det_per_target": cfg.det_per_target,
-            "refs_dir": os.path.abspath(cfg.refs_dir) if cfg.refs_dir else "",
-            "pnp_reproj_px": cfg.pnp_reproj_px, "pnp_iterations": cfg.pnp_iterations}
+            "refs_dir": os.path.abspath(refs) if refs else "",
+            "refs_sha256": (runs.file_sha256(refs_json) if refs_json is not None
+                            and refs_json.is_file() else ""),
+            "pnp_reproj_px": cfg.pnp_reproj_px, "pnp_iterations": cfg.pnp_iterations,
+            "obj_ids": sorted(int(o) for o in split["obj_ids"]) if split is not None else []}
+
+
+_FRESH = "choose another out=... or pass resume=false to start over (this deletes its results)"
 
 
 def _prepare_out(cfg: EvalConfig, out: Path, ident: dict, stage_names: list[str]):
     """Set up (or resume) the model-mode files; returns (done records by image, dropped rows)."""
+    from .. import runs
+
     res_csv, prog, run_json = out / "results.csv", out / "progress.jsonl", out / "run.json"
     stage_csvs = [out / "stages" / f"{n}.csv" for n in stage_names]
     if cfg.resume and (res_csv.exists() or prog.exists()):
@@ -73,15 +94,9 @@ def _prepare_out(cfg: EvalConfig, out: Path, ident: dict, stage_names: list[str]
                             f"command (no {prog.name} / {run_json.name}); choose another out=... "
                             f"or pass resume=false to overwrite it")
         try:
-            old = json.loads(run_json.read_text())
-        except ValueError as e:
-            raise EvalError(f"{run_json}: not valid JSON ({e}); pass resume=false to start over")
-        diff = [k for k in ident if old.get(k) != ident[k]]
-        if diff:
-            k = diff[0]
-            raise EvalError(f"{out} holds a run with other settings ({k}: {old.get(k)!r} there, "
-                            f"{ident[k]!r} now); choose another out=... or pass resume=false to "
-                            f"start over")
+            runs.check_identity(out, ident, _FRESH, error=EvalError)
+        except runs.RunError as e:  # malformed run.json
+            raise EvalError(f"{e}; or pass resume=false to start over") from None
         recs = {(int(r["scene_id"]), int(r["im_id"])): r for r in _read_progress(prog)}
         done = set(recs)
         dropped = _keep_rows_of(res_csv, done)
@@ -92,9 +107,8 @@ def _prepare_out(cfg: EvalConfig, out: Path, ident: dict, stage_names: list[str]
     for p in [res_csv, prog] + stage_csvs + old_stages:
         if p.exists():
             p.unlink()
-    atomic_write_text(run_json, json.dumps(ident, indent=1, sort_keys=True) + "\n")
+    runs.write_identity(out, ident)
     return {}, 0
-
 
 
 def _progress_bar(it, total, enabled, desc):
@@ -145,7 +159,7 @@ def _run_model(cfg: EvalConfig, split: dict, out: Path, skipped: Counter, notes:
         pnp_iterations=cfg.pnp_iterations)
     stage_names = (["medoid"] + [iter_stage(k) for k in range(1, cfg.n_iters + 1)]
                    if cfg.method == "mrpe" else [])
-    ident = _run_identity(cfg, boxes)
+    ident = _run_identity(cfg, boxes, split, est.refs_dir)
     recs, dropped = _prepare_out(cfg, out, ident, stage_names)
     save_resolved(cfg, out)
     if recs:

@@ -4,15 +4,14 @@ with a rotation), copy them to ``out/results.csv`` and take the timings from its
 from __future__ import annotations
 
 import codecs
-import json
 import os
 from collections import Counter
 
 import numpy as np
 
+from .. import runs
 from ..config import save_resolved
 from ..data import bop
-from ..fsio import atomic_write_text
 from .config import EvalConfig
 from ..data.validate import NOISE_TOL, orthonormality_error, rotation_problem
 
@@ -87,8 +86,8 @@ def score_results_file(cfg: EvalConfig, split: dict, out, skipped: Counter,
     dst = out / "results.csv"
     if not (dst.exists() and os.path.samefile(dst, cfg.results)):
         bop.save_results_csv(dst, rows)
-    atomic_write_text(out / "run.json", json.dumps({"mode": "results", "results":
-                                               os.path.abspath(cfg.results)}, indent=1) + "\n")
+    runs.write_identity(out, {"command": "eval", "mode": "results",
+                              "results": os.path.abspath(cfg.results)})
     im_time = {}
     im_n = Counter()
     for r in rows:

@@ -6,6 +6,7 @@ import json
 from collections import Counter
 from pathlib import Path
 
+from .. import runs
 from ..data import bop
 from ..fsio import atomic_write_text
 from .config import METRIC_KEYS, EvalConfig, EvalError
@@ -30,7 +31,15 @@ def run(cfg: EvalConfig) -> dict:
         raise EvalError(f"{out} holds the results of a model run (progress.jsonl); scoring "
                         f"{cfg.results} there would replace its results.csv: choose another "
                         f"out=...")
-    out.mkdir(parents=True, exist_ok=True)
+    runs.check_writable_dir(out, "out", error=EvalError)
+    runs.claim_folder(out, "eval", error=EvalError)
+    with runs.RunLock(out, ".run.lock", "eval", error=EvalError):
+        return _run(cfg, out)
+
+
+def _run(cfg: EvalConfig, out: Path) -> dict:
+    from ..metrics.scores import add_s_recall, evaluate_split
+
     split = load_split(cfg)
     notes = list(split["notes"])
     skipped: Counter = Counter()

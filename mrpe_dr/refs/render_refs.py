@@ -473,12 +473,22 @@ def _npz_fingerprint(path: Path) -> str | None:
 
 def build_references(cfg: RefsConfig) -> dict:
     """Make (or bring up to date) the references of ``cfg``; returns a summary
-    ``{"out": Path, "rendered": [obj_id...], "skipped": [obj_id...]}``.
+    ``{"out": Path, "rendered": [obj_id...], "skipped": [obj_id...]}``. One process at a time
+    per output folder (``<out>/.refs.lock``, :class:`mrpe_dr.runs.RunLock`).
 
-    Raises :class:`RefsError` (too few eligible samples, unknown object), ``BopError`` (bad
-    dataset files) or ``ConfigError`` (missing ``dataset``).
+    Raises :class:`RefsError` (too few eligible samples, unknown object, output folder in use or
+    not writable), ``BopError`` (bad dataset files) or ``ConfigError`` (missing ``dataset``).
     """
+    import contextlib
+
+    with contextlib.ExitStack() as stack:  # the lock is taken once the selection succeeded
+        return _build_references(cfg, stack)
+
+
+def _build_references(cfg: RefsConfig, stack) -> dict:
     from tqdm import tqdm
+
+    from ..runs import RunLock, check_writable_dir
 
     if not cfg.dataset:
         raise ConfigError("key 'dataset' is required (the BOP dataset root), e.g. dataset=data/synth")
@@ -506,6 +516,8 @@ def build_references(cfg: RefsConfig) -> dict:
     size_cache: dict = {}
     chosen_of = {o: _choose(by_obj[o], o, cfg, size_cache) for o in obj_ids}
 
+    check_writable_dir(out, "out", error=RefsError)
+    stack.enter_context(RunLock(out, ".refs.lock", "render-refs", error=RefsError))
     refs_dir = out / "refs"
     refs_dir.mkdir(parents=True, exist_ok=True)
     _remove_stale_tmp(refs_dir)

@@ -403,7 +403,7 @@ def test_resume_gives_identical_files(dataset, models_dir, tmp_path):
             assert g0["obj_id"] == g1["obj_id"] and np.allclose(g0["cam_t_m2c"], g1["cam_t_m2c"])
     # a live lock (another generator on the same folder) is refused
     (out / ".synth.lock").write_text(str(os.getppid()))
-    with pytest.raises(G.SynthError, match="being generated"):
+    with pytest.raises(G.SynthError, match="in use by synth process"):
         G.generate(cfg, progress=False, log=lambda s: None)
     (out / ".synth.lock").unlink()
 
