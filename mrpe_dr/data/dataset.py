@@ -26,6 +26,7 @@ import torch
 
 from ..geometry.camera import crop_box_from_bbox, crop_image, crop_intrinsics
 from . import bop
+from .validate import nearest_rotation
 
 __all__ = ["QueryCropDataset", "color_jitter", "collate"]
 
@@ -93,6 +94,12 @@ class QueryCropDataset(torch.utils.data.Dataset):
         if not keep:
             raise bop.BopError(f"{bop.split_dir(self.root, split)}: no instance of objects {self.obj_ids} "
                                f"with visib_fract >= {min_visib_fract}")
+        # images and masks at another size than the camera's would train on garbage (masks
+        # at the wrong size gave L_G = L_E = 0): a clear error naming the file, up front
+        from .validate import check_split_image_sizes
+
+        check_split_image_sizes(self.root, split, [(p, w) for it in keep for p, w in (
+            (it["rgb_path"], "rgb"), (it["mask_visib_path"], "mask_visib"))], require=True)
         self.items = keep
         self.input_size, self.feat_size = int(input_size), int(feat_size)
         self.crop_scale, self.bbox_key = crop_scale, bbox_key
@@ -142,7 +149,8 @@ class QueryCropDataset(torch.utils.data.Dataset):
             "K": torch.from_numpy(crop_intrinsics(K, box, self.feat_size)).float(),
             "K_full": torch.from_numpy(K).float(),
             "crop_box": torch.from_numpy(np.asarray(box, dtype=np.float32)),
-            "R": torch.from_numpy(np.asarray(it["R"], dtype=np.float32)),
+            # the official BOP GT is orthonormal to ~1e-2; the rigid renderer needs a rotation
+            "R": torch.from_numpy(np.asarray(nearest_rotation(it["R"]), dtype=np.float32)),
             "t": torch.from_numpy(np.asarray(it["t"], dtype=np.float32)),
             "obj_id": torch.tensor(it["obj_id"]),
             "obj_index": torch.tensor(self.obj_index[it["obj_id"]]),

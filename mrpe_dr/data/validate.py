@@ -30,7 +30,8 @@ import numpy as np
 from . import bop
 
 __all__ = ["ROTATION_TOL", "NOISE_TOL", "rotation_problem", "orthonormality_error",
-           "check_rotation", "nearest_rotation", "image_size", "check_image_size", "expected_image_size"]
+           "check_rotation", "nearest_rotation", "image_size", "check_image_size", "expected_image_size",
+           "check_split_image_sizes"]
 
 ROTATION_TOL = 0.1
 """Largest ``max |R R^T - I|`` of a matrix still scored as a rotation (module docstring)."""
@@ -173,3 +174,30 @@ def check_image_size(path, size_wh, expected_wh, source: str, what: str = "image
     raise bop.BopError(f"{what} is {size_wh[0]}x{size_wh[1]} pixels, expected "
                        f"{expected_wh[0]}x{expected_wh[1]} (width x height, from {source})",
                        path, what)
+
+
+def check_split_image_sizes(root, split: str, paths, skip_unreadable: bool = False,
+                            require: bool = False) -> int:
+    """Check that every file of ``paths`` (``(path, what)`` pairs: ``what`` is ``rgb``, ``mask``,
+    ``depth``...) has the split's image size (:func:`expected_image_size`, from the first
+    ``rgb`` path when there is no camera.json). Missing files are not checked (their readers say
+    so) unless ``require``: then a missing file is an error here. ``skip_unreadable``: an empty or undecodable file is left to the caller
+    (which skips and counts it) instead of raising. Returns the number of files checked."""
+    paths = list(dict.fromkeys((os.fspath(p), w) for p, w in paths))
+    first_rgb = next((p for p, w in paths if w == "rgb" and os.path.isfile(p)), None)
+    expected, source = expected_image_size(root, split, first_rgb)
+    n = 0
+    for p, what in paths:
+        if require and not os.path.isfile(p):
+            raise bop.BopError(f"{what} file not found (expected an existing file)", p, what)
+        if expected is None or not os.path.isfile(p):
+            continue
+        try:
+            size = image_size(p)
+        except bop.BopError:
+            if skip_unreadable:
+                continue
+            raise
+        check_image_size(p, size, expected, source, what)
+        n += 1
+    return n

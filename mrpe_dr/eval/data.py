@@ -69,6 +69,14 @@ def load_split(cfg: EvalConfig) -> dict:
                            for gi, (g, inf) in enumerate(zip(sg[i], infos))]
             cams[(s, i)] = {"K": np.asarray(sc[i]["cam_K"], np.float64),
                             "depth_scale": float(sc[i]["depth_scale"])}
+    # every image (and depth image, for VSD) must have the camera's size: a depth image at
+    # half size would make VSD compare the wrong pixels (unreadable RGB: skipped and counted)
+    from ..data.validate import check_split_image_sizes
+
+    files = [(bop.rgb_path(root, cfg.split, s, i), "rgb") for s, i in images]
+    if cfg.vsd:
+        files += [(bop.depth_path(root, cfg.split, s, i), "depth") for s, i in images]
+    check_split_image_sizes(root, cfg.split, files, skip_unreadable=True)
     return {"targets": targets, "images": images, "gts": gts, "cams": cams,
             "obj_ids": sorted({t["obj_id"] for t in targets}), "notes": notes}
 
