@@ -45,6 +45,7 @@ def _run(cfg: EvalConfig, out: Path) -> dict:
     skipped: Counter = Counter()
     skipped_detail: list[str] = []
     models, meshes = metric_models(cfg.dataset, split["obj_ids"], cfg.max_sym_disc_step)
+    _count_gt_without_model(cfg, split, skipped, skipped_detail, notes)
 
     renderer = None
 
@@ -116,3 +117,23 @@ def _run(cfg: EvalConfig, out: Path) -> dict:
     _write_report(out / "report.md", metrics, cfg, overlay_paths, skipped_detail)
     return metrics
 
+
+
+def _count_gt_without_model(cfg: EvalConfig, split: dict, skipped: Counter, skipped_detail: list,
+                            notes: list) -> None:
+    """GT instances of objects that have no model. A target object without one is an error
+    (:func:`metric_models`); an instance of a non-target object is not scored, as in BOP, which
+    is legitimate, but it is counted (``gt_without_model``) and named instead of being dropped
+    without a word."""
+    infos = bop.load_models_info(bop.models_info_path(cfg.dataset))
+    lost = [(s, i, g["gt_idx"], g["obj_id"]) for (s, i), lst in sorted(split["gts"].items())
+            for g in lst if g["obj_id"] not in infos]
+    if not lost:
+        return
+    skipped["gt_without_model"] += len(lost)
+    skipped_detail += [f"{bop.scene_gt_path(cfg.dataset, cfg.split, s)}: im_id {i} gt {gi}: "
+                       f"obj_id {o} has no model (not in {bop.models_info_path(cfg.dataset)})"
+                       for s, i, gi, o in lost]
+    objs = sorted({o for *_, o in lost})
+    notes.append(f"{len(lost)} GT instance(s) of object(s) {objs} without a model are not "
+                 f"targets and are not scored (as BOP); they still occlude the targets")

@@ -110,3 +110,41 @@ def test_header_only_results_csv_scores_zero_with_a_note(tiny_ds, tmp_path, run_
     assert rc == 0, err
     m = json.loads((out / "metrics.json").read_text())
     assert m["ar"] == 0.0 and any("no row" in n for n in m["notes"])
+
+
+def _add_gt_instance(root, obj_id):
+    """Append an instance of ``obj_id`` to scene 1 image 0 (scene_gt + scene_gt_info)."""
+    p, pi = bop.scene_gt_path(root, "test", 1), bop.scene_gt_info_path(root, "test", 1)
+    gts, infos = bop.load_scene_gt(p), bop.load_scene_gt_info(pi)
+    gts[0].append({"obj_id": obj_id, "cam_R_m2c": np.eye(3), "cam_t_m2c": np.array([0, 0, 0.5])})
+    infos[0].append(dict(infos[0][0]))
+    bop.save_scene_gt(p, gts)
+    bop.save_scene_gt_info(pi, infos)
+
+
+def test_gt_of_an_object_without_a_model_is_counted(tiny_ds, ds_copy, tmp_path, run_eval):
+    _add_gt_instance(ds_copy, 7)
+    csv = tmp_path / "gt.csv"
+    bop.save_results_csv(csv, gt_rows(tiny_ds["root"]))
+    out = tmp_path / "out"
+    rc, err = run_eval("--dataset", ds_copy, "--results", csv, "--out", out, "n_overlays=0",
+                       "vsd=false", "progress=false")
+    assert rc == 0, err
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["skipped"] == {"gt_without_model": 1} and m["ar"] == pytest.approx(1.0)
+    rep = (out / "report.md").read_text()
+    assert "gt_without_model: 1" in rep and "im_id 0 gt 2: obj_id 7 has no model" in rep
+
+
+def test_target_object_without_a_model_is_an_error(tiny_ds, ds_copy, tmp_path, run_eval):
+    _add_gt_instance(ds_copy, 7)
+    tp = bop.test_targets_path(ds_copy)
+    bop.save_test_targets(tp, bop.load_test_targets(tp) + [
+        {"scene_id": 1, "im_id": 0, "obj_id": 7, "inst_count": 1}])
+    csv = tmp_path / "gt.csv"
+    bop.save_results_csv(csv, gt_rows(tiny_ds["root"]))
+    rc, err = run_eval("--dataset", ds_copy, "--results", csv, "--out", tmp_path / "o",
+                       "n_overlays=0", "vsd=false", "progress=false")
+    assert rc == 2
+    msg = one_line_error(err)
+    assert "models_info.json" in msg and "object 7" in msg
