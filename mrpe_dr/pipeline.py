@@ -42,7 +42,9 @@ no estimate (counted as ``pnp_failed``).
 
 Detections whose object is not known (not in the checkpoint, without references or without a
 mesh in the renderer) are skipped and counted (``unknown_object``), as are boxes with zero width
-or height (``empty_bbox``); :meth:`estimate_with_info` returns the counts.
+or height (``empty_bbox``) and boxes that do not overlap the image or are more than
+``MAX_BOX_SIZE`` (10) times its size (``bbox_outside_image``: their crop would be empty and its
+intrinsics degenerate); :meth:`estimate_with_info` returns the counts.
 """
 
 from __future__ import annotations
@@ -67,6 +69,8 @@ STAGE_CROP = "crop"
 STAGE_MULTI = "extractor+multi_ref"
 STAGE_EXTRACTOR = "extractor"
 STAGE_PNP = "pnp"
+MAX_BOX_SIZE = 10.0
+"""A detection box larger than this many times the image (or not overlapping it) is skipped."""
 
 
 def iter_stage(k: int) -> str:
@@ -367,6 +371,11 @@ class PoseEstimator:
                 continue
             if bb.shape != (4,) or not np.isfinite(bb).all() or bb[2] <= 0 or bb[3] <= 0:
                 skipped["empty_bbox"] += 1
+                continue
+            H, W = image_rgb.shape[:2]
+            if (bb[0] >= W or bb[1] >= H or bb[0] + bb[2] <= 0 or bb[1] + bb[3] <= 0
+                    or max(bb[2], bb[3]) > MAX_BOX_SIZE * max(H, W)):
+                skipped["bbox_outside_image"] += 1
                 continue
             dets.append({"obj_id": o, "bbox": bb, "score": float(d.get("score", 1.0))})
             det_idx.append(i)

@@ -36,7 +36,7 @@ from .fsio import atomic_write_text, pid_alive
 
 __all__ = ["RunError", "RunLock", "file_sha256", "files_digest", "dataset_digest",
            "read_identity", "write_identity", "check_identity", "claim_folder", "IDENTITY_FILE",
-           "check_writable_dir"]
+           "check_writable_dir", "check_device", "check_variant", "cli_call"]
 
 IDENTITY_FILE = "run.json"
 MARKERS = {"train": ("last.pt", "log.jsonl"), "eval": ("progress.jsonl", "metrics.json"),
@@ -236,3 +236,54 @@ def _flatten(d: dict, prefix: str = "") -> dict:
 def _short(v) -> str:
     t = repr(v)
     return t if len(t) <= 80 else t[:77] + "..."
+
+
+# ----------------------------------------------------------------------------------------------
+# devices, and the command-line wrapper
+# ----------------------------------------------------------------------------------------------
+
+def check_device(device: str, error=RunError, key: str = "device") -> None:
+    """Refuse a torch device that is not ``cpu``, ``cuda`` or ``cuda:N``, or a CUDA device that
+    this torch cannot use."""
+    import re
+
+    if not re.fullmatch(r"cpu|cuda(:\d+)?", str(device)):
+        raise error(f"key '{key}': expected cpu, cuda or cuda:N, got {device!r}")
+    if str(device).startswith("cuda"):
+        import torch
+
+        if not torch.cuda.is_available():
+            raise error(f"key '{key}': expected a usable device, but {device} was requested and "
+                        f"torch.cuda.is_available() is False; use {key}=cpu")
+        idx = int(str(device).split(":")[1]) if ":" in str(device) else 0
+        if idx >= torch.cuda.device_count():
+            raise error(f"key '{key}': expected one of cuda:0..cuda:"
+                        f"{torch.cuda.device_count() - 1}, got {device!r}")
+
+
+def check_variant(variant: str, error=RunError, key: str = "variant") -> None:
+    """Refuse a Mitsuba variant that cannot be used (:func:`mrpe_dr.render.variant_problem`)."""
+    from .render import variant_problem
+
+    why = variant_problem(variant)
+    if why is not None:
+        raise error(f"key '{key}': {why}")
+
+
+def cli_call(fn, errors: tuple, prog: str) -> tuple[int, object]:
+    """Run ``fn()`` for a command line: the expected errors (``errors``), a failed file write
+    (``OSError``) and Ctrl-C become one line on stderr instead of a traceback. Returns
+    ``(exit status, fn's result or None)``: 0, 2 (bad input / cannot write) or 130 (interrupted)."""
+    import sys
+
+    try:
+        return 0, fn()
+    except errors as e:
+        print(f"error: {e}", file=sys.stderr)
+    except OSError as e:  # a read-only or full disk, a folder removed under us
+        print(f"error: {e}", file=sys.stderr)
+    except KeyboardInterrupt:
+        print(f"{prog}: interrupted; rerun the same command to resume (finished work is kept)",
+              file=sys.stderr)
+        return 130, None
+    return 2, None

@@ -45,6 +45,7 @@ import torch
 import torch.distributed as dist
 
 from . import runs
+from .runs import cli_call
 from .checkpoint import load_checkpoint, save_checkpoint
 from .config import ConfigError, add_config_args, load_config, save_resolved, to_dict
 from .data import bop
@@ -139,7 +140,7 @@ class TrainConfig:
     """Seed of the initialisation, data order and augmentations."""
     device: str = field(default="cpu", metadata={"choices": ("cpu", "cuda")})
     """Torch device; cuda also selects Mitsuba's cuda_ad_rgb variant unless `variant` is set."""
-    variant: str = ""
+    variant: str = field(default="", metadata={"choices": ("", "llvm_ad_rgb", "cuda_ad_rgb")})
     """Mitsuba variant; empty: llvm_ad_rgb on cpu, cuda_ad_rgb on cuda."""
     threads: int = field(default=0, metadata={"min": 0})
     """torch.set_num_threads (0: torch's default)."""
@@ -286,8 +287,9 @@ class Trainer:
         self.distributed = self.world > 1
         if cfg.threads:
             torch.set_num_threads(cfg.threads)
-        if cfg.device == "cuda" and not torch.cuda.is_available():
-            raise ConfigError("key 'device': cuda requested but torch.cuda.is_available() is False")
+        runs.check_device(cfg.device, error=ConfigError)
+        runs.check_variant(cfg.variant or ("cuda_ad_rgb" if cfg.device == "cuda"
+                                           else "llvm_ad_rgb"), error=ConfigError)
         if self.distributed and not dist.is_initialized():
             dist.init_process_group("nccl" if cfg.device == "cuda" else "gloo")
         self.device = torch.device(cfg.device if cfg.device == "cpu"
@@ -532,13 +534,22 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m mrpe_dr.train", description=__doc__.split("\n\n")[0])
     add_config_args(ap, TrainConfig, "configs/train.yaml")
     args = ap.parse_args(argv)
-    try:
+    from .checkpoint import CheckpointError
+    from .refs.render_refs import RefsError
+
+    trainer = None
+
+    def go():
+        nonlocal trainer
         cfg = load_config(TrainConfig, args.config, args.overrides)
         trainer = Trainer(cfg)
-        last = trainer.run()
-    except (ConfigError, bop.BopError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+        return trainer.run()
+
+    rc, last = cli_call(go, (ConfigError, bop.BopError, RefsError, CheckpointError,
+                             runs.RunError), "train")
+    if rc:
+        return rc
+    cfg = trainer.cfg
     if trainer.rank == 0:
         print(json.dumps({k: v for k, v in last.items() if not k.startswith("t_")}))
         print(f"checkpoint: {Path(cfg.out) / 'last.pt'}")

@@ -517,7 +517,9 @@ def load_model(root, obj_id: int) -> dict:
     p = model_path(root, obj_id)
     if not os.path.isfile(p):
         raise BopError(f"field 'obj_id' = {obj_id}: no model file (expected {p})", p, "obj_id")
-    return read_ply(p)
+    from .validate import check_mesh  # faces to render, a non-zero extent
+
+    return check_mesh(read_ply(p), p)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -601,6 +603,8 @@ def _validate_model_info(info, path, where) -> dict:
     for f in _INFO_FIELDS:
         out[f] = _num(_get(info, f, path, where), path, where, f,
                       nonneg=f == "diameter" or f.startswith("size"))
+    if out["diameter"] <= 0:  # every metric threshold is a fraction of it
+        raise _fail(path, where, "diameter", "a positive number (mm)", out["diameter"])
     if "symmetries_discrete" in info:
         syms = info["symmetries_discrete"]
         if not isinstance(syms, list):
@@ -896,7 +900,12 @@ def save_test_targets(path, targets: Iterable[Mapping]) -> None:
 
 def _imread(path, flags):
     data = _read_bytes(path, "image file")
-    im = cv2.imdecode(np.frombuffer(data, np.uint8), flags)
+    if not data:
+        raise BopError("empty image file (0 bytes; expected a PNG/JPEG file)", path)
+    try:
+        im = cv2.imdecode(np.frombuffer(data, np.uint8), flags)
+    except cv2.error:
+        im = None
     if im is None:
         raise BopError("could not decode image (expected a PNG/JPEG file)", path)
     return im

@@ -31,7 +31,7 @@ from . import bop
 
 __all__ = ["ROTATION_TOL", "NOISE_TOL", "rotation_problem", "orthonormality_error",
            "check_rotation", "nearest_rotation", "image_size", "check_image_size", "expected_image_size",
-           "check_split_image_sizes"]
+           "check_split_image_sizes", "check_mesh"]
 
 ROTATION_TOL = 0.1
 """Largest ``max |R R^T - I|`` of a matrix still scored as a rotation (module docstring)."""
@@ -88,6 +88,21 @@ def check_rotation(R, path, where: str, field: str) -> None:
     why = rotation_problem(R)
     if why is not None:
         raise bop.BopError(f"{where}: field '{field}': {why}", path, field)
+
+
+def check_mesh(model: dict, path) -> dict:
+    """Refuse an object model (:func:`mrpe_dr.data.bop.read_ply` dict) that cannot be rendered
+    or measured: no triangle, or all vertices at one point (zero extent). Returns ``model``."""
+    pts, faces = model["pts"], model["faces"]
+    if len(pts) == 0:
+        raise bop.BopError("the model has no vertex (expected a triangle mesh)", path, "vertex")
+    if len(faces) == 0:
+        raise bop.BopError(f"the model has {len(pts)} vertices but no face (expected a triangle "
+                           f"mesh: the renderer draws faces)", path, "face")
+    if float(np.ptp(pts, axis=0).max()) <= 0:
+        raise bop.BopError(f"all {len(pts)} vertices of the model are identical (expected a mesh "
+                           f"with a non-zero extent)", path, "vertex")
+    return model
 
 
 # ----------------------------------------------------------------------------------------------

@@ -9,7 +9,7 @@ from pathlib import Path
 
 from ..config import ConfigError, add_config_args, load_config
 from ..data import bop
-from ..runs import RunError
+from ..runs import RunError, cli_call
 from .config import DESCRIPTION, EvalConfig, EvalError
 from .runner import run
 
@@ -42,7 +42,10 @@ def main(argv: list[str] | None = None) -> int:
     except ImportError:  # pragma: no cover
         RefsError = EvalError  # noqa: N806
     t0 = time.time()
-    try:
+    cfg = None
+
+    def go():
+        nonlocal cfg
         cfg = load_config(EvalConfig, args.config, args.overrides)
         for k in _FLAGS:
             v = getattr(args, k)
@@ -52,10 +55,12 @@ def main(argv: list[str] | None = None) -> int:
             cfg.validate()
         except ValueError as e:
             raise ConfigError(f"command line: {e}") from e
-        m = run(cfg)
-    except (ConfigError, EvalError, bop.BopError, CheckpointError, RefsError, RunError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+        return run(cfg)
+
+    rc, m = cli_call(go, (ConfigError, EvalError, bop.BopError, CheckpointError, RefsError,
+                          RunError), "eval")
+    if rc:
+        return rc
     vsd = "n/a" if m["ar_vsd"] is None else f"{100 * m['ar_vsd']:.1f}"
     print(f"{cfg.out}: AR {100 * m['ar']:.1f} (VSD {vsd}, MSSD {100 * m['ar_mssd']:.1f}, "
           f"MSPD {100 * m['ar_mspd']:.1f}), ADD(-S) 0.1d {100 * m['add_s_0.1d']:.1f}, "

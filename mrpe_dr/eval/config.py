@@ -66,8 +66,8 @@ class EvalConfig:
     resume: bool = True
     """Model mode: skip the images already in out/progress.jsonl (false: start over)."""
     device: str = "cpu"
-    """Torch device of the network (cpu, cuda)."""
-    variant: str = "llvm_ad_rgb"
+    """Torch device of the network (cpu, cuda, cuda:N)."""
+    variant: str = field(default="llvm_ad_rgb", metadata={"choices": ("llvm_ad_rgb", "cuda_ad_rgb")})
     """Mitsuba variant of the renderer (llvm_ad_rgb on CPU, cuda_ad_rgb)."""
     warmup: bool = True
     """Model mode: one untimed estimate before the first image (JIT compilation, allocations)."""
@@ -77,6 +77,10 @@ class EvalConfig:
     """Show a progress bar."""
 
     def validate(self) -> None:
+        import re
+
+        if not re.fullmatch(r"cpu|cuda(:\d+)?", self.device):
+            raise ValueError(f"key 'device': expected cpu, cuda or cuda:N, got {self.device!r}")
         if self.checkpoint and self.results:
             raise ValueError("keys 'checkpoint' and 'results' are exclusive: give a checkpoint "
                              "to run the model, or a results CSV to score")

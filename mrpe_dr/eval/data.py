@@ -188,12 +188,18 @@ def _is_rotation(R) -> bool:
 
 
 def _image_width(cfg, split) -> float:
+    """The image width for the MSPD normalisation: camera.json's, else the first readable target
+    image's (an unreadable one is skipped and counted elsewhere), else BOP's 640."""
+    from ..data.validate import image_size
+
     cam_json = bop.camera_path(cfg.dataset)
     if os.path.isfile(cam_json):
         return float(bop.load_camera_json(cam_json)["width"])
-    if split["images"]:
-        s, i = split["images"][0]
-        return float(bop.load_image(bop.rgb_path(cfg.dataset, cfg.split, s, i)).shape[1])
+    for s, i in split["images"]:
+        try:
+            return float(image_size(bop.rgb_path(cfg.dataset, cfg.split, s, i))[0])
+        except bop.BopError:
+            continue
     return 640.0
 
 

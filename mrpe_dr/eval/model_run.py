@@ -149,6 +149,10 @@ def _run_model(cfg: EvalConfig, split: dict, out: Path, skipped: Counter, notes:
         dets_all = defaultdict(list)
         for d in bop.load_detections(cfg.detections):
             dets_all[(d["scene_id"], d["im_id"])].append(d)
+        n_none = sum(1 for im in split["images"] if not dets_all.get(im))
+        if n_none:
+            notes.append(f"{n_none} of {len(split['images'])} target image(s) have no detection "
+                         f"in {cfg.detections}: their targets count as misses")
     else:
         boxes = "gt+jitter" if cfg.bbox_jitter > 0 else "gt"
         dets_all = None

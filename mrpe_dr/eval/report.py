@@ -72,9 +72,13 @@ def _write_report(path: Path, m: dict, cfg: EvalConfig, overlays: list[Path], sk
             L += ["", "| obj | median ms / instance |", "|---|---|"]
             for o, v in m["timings_per_object_id"].items():
                 L.append(f"| {o} | {v:.1f} |")
-    elif m["time_per_image_s"] is not None:
+    elif m["time_per_image_s"] is not None and m["method"] == "results":
+        tpo = m["time_per_object_s"]
         L.append(f"From the CSV's time column: {m['time_per_image_s'] * 1e3:.1f} ms per image "
-                 f"(mean), {m['time_per_object_s'] * 1e3:.1f} ms per object.")
+                 f"(mean), {_fmt(tpo * 1e3 if tpo is not None else None, False)} ms per object.")
+    elif m["time_per_image_s"] is not None:
+        L.append(f"Time per image {m['time_per_image_s'] * 1e3:.1f} ms (mean); no object was "
+                 f"estimated, so there are no stage timings.")
     else:
         L.append("No timing information.")
     L += ["", "## Skipped", ""]

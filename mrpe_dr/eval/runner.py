@@ -31,6 +31,8 @@ def run(cfg: EvalConfig) -> dict:
         raise EvalError(f"{out} holds the results of a model run (progress.jsonl); scoring "
                         f"{cfg.results} there would replace its results.csv: choose another "
                         f"out=...")
+    runs.check_device(cfg.device, error=EvalError)
+    runs.check_variant(cfg.variant, error=EvalError)
     runs.check_writable_dir(out, "out", error=EvalError)
     runs.claim_folder(out, "eval", error=EvalError)
     with runs.RunLock(out, ".run.lock", "eval", error=EvalError):

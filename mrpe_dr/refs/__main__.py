@@ -31,17 +31,22 @@ examples:
 def main(argv: list[str] | None = None) -> int:
     from ..config import ConfigError, add_config_args, load_config
     from ..data.bop import BopError
-    from .render_refs import RefsConfig, RefsError, build_references
+    from .render_refs import RefsConfig, RefsError
 
     parser = argparse.ArgumentParser(prog="python -m mrpe_dr.refs", description=DESCRIPTION)
     add_config_args(parser, RefsConfig, default_config="configs/refs.yaml")
     args = parser.parse_args(argv)
-    try:
+    from .. import runs
+    from . import render_refs
+
+    def go():
         cfg = load_config(RefsConfig, args.config, args.overrides)
-        summary = build_references(cfg)
-    except (ConfigError, RefsError, BopError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+        return render_refs.build_references(cfg)
+
+    rc, summary = runs.cli_call(go, (ConfigError, RefsError, BopError, runs.RunError),
+                                "render-refs")
+    if rc:
+        return rc
     out = summary["out"]
     print(f"references in {out}: rendered {len(summary['rendered'])} object(s) "
           f"{summary['rendered']}, up to date {len(summary['skipped'])} {summary['skipped']}")

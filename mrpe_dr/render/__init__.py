@@ -21,6 +21,7 @@ from __future__ import annotations
 import mrpe_dr  # noqa: F401  (selects a usable libLLVM before Dr.Jit is imported)
 
 __all__ = ["DEFAULT_VARIANT", "SUPPORTED_VARIANTS", "VariantError", "set_variant", "ensure_variant", "variant",
+           "variant_problem",
            "FeatureRenderer", "SurfaceColors", "mitsuba_mesh", "build_scene", "object_scene_dict"]
 
 DEFAULT_VARIANT = "llvm_ad_rgb"
@@ -35,6 +36,30 @@ def variant() -> str | None:
     import mitsuba as mi
 
     return mi.variant()
+
+
+def variant_problem(name: str) -> str | None:
+    """Why ``name`` cannot be used as the renderer's variant in this process (None if it can):
+    not one we support, missing from this Mitsuba build, its Dr.Jit backend unavailable (no CUDA
+    for ``cuda_ad_rgb``), or another variant already active."""
+    import drjit as dr
+    import mitsuba as mi
+
+    if name not in SUPPORTED_VARIANTS:
+        return f"expected one of {list(SUPPORTED_VARIANTS)}, got {name!r}"
+    if name not in mi.variants():
+        return f"this Mitsuba build has no variant {name!r} (available: {mi.variants()})"
+    backend = dr.JitBackend.CUDA if name.startswith("cuda") else dr.JitBackend.LLVM
+    if not dr.has_backend(backend):
+        return (f"expected a variant that this machine can run: {name!r} needs the Dr.Jit "
+                f"{backend.name} backend, which is not available here" + (
+                    " (no CUDA GPU / driver)" if name.startswith("cuda") else "")
+                + f"; use variant={DEFAULT_VARIANT}")
+    active = mi.variant()
+    if active is not None and active != name:
+        return (f"expected the variant already active in this process ({active!r}); cannot "
+                f"switch to {name!r}")
+    return None
 
 
 def _activate(name: str | None = None) -> str:
