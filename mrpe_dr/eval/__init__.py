@@ -49,12 +49,21 @@ with ``bbox_jitter = j`` the centre moves by ``U(-j, j) * (w, h)`` and w, h are 
 sees the same boxes).
 
 Robustness: a detection of an object the checkpoint or the models do not know is skipped and
-counted (``unknown_object``); an image without detections or targets is fine; a checkpoint that
-was not trained on the evaluated objects is refused (:class:`mrpe_dr.checkpoint.CheckpointError`);
-malformed CSV rows (results mode) are skipped, counted and listed. Results are written image by
+counted (``unknown_object``), and so is a box that misses the image or is absurdly large
+(``bbox_outside_image``); an image without detections or targets is fine (noted); an unreadable
+(empty, undecodable) RGB image is skipped and counted (``image_unreadable``) on every run; a GT
+instance of a non-target object without a model is counted (``gt_without_model``); a checkpoint
+that was not trained on the evaluated objects is refused
+(:class:`mrpe_dr.checkpoint.CheckpointError`). Results mode: malformed CSV rows are skipped,
+counted and listed; rotations are scored as they are when they are rotations up to float noise
+(as bop_toolkit; the official GT is orthonormal to ~1e-2), rows whose R is not a rotation at all
+(det <= 0, max ``|R R^T - I|`` > 0.1) are counted (``invalid_rotation``) with the reason; a file
+that is empty, binary or has no parseable row is an error. Every RGB and depth image must have
+the camera's size (:mod:`mrpe_dr.data.validate`). Results are written image by
 image (append + fsync): an interrupted run keeps every finished image, and a rerun with the same
 ``out`` (``resume: true``) skips the images listed in ``progress.jsonl`` (rows of an image that
-was being written when the run died are dropped and recomputed).
+was being written when the run died are dropped and recomputed) when its identity
+(``run.json``) matches. Errors are one line on stderr (exit 2), Ctrl-C too (exit 130).
 
 VSD (``vsd: true``) needs the split's ``depth/`` images; it renders the model's depth for every
 pre-selected estimate and every GT (slow on large splits). Without depth it is skipped with a
