@@ -16,7 +16,10 @@ augmentation of ``(seed, epoch, index)`` or ``(seed, step)``, so ``resume`` from
 checkpoint ``<out>/last.pt`` (model, optimizer, scheduler, step) continues exactly where an
 uninterrupted run would be. Outputs in ``out``: ``config.yaml``, ``log.jsonl`` (one line per
 logged step), ``loss.png``, ``last.pt`` and, with ``snapshot_every``, the weights at every that
-many steps in ``snapshots/`` (for learning curves).
+many steps in ``snapshots/`` (for learning curves). ``run.json`` is the run's identity (the
+config but for :data:`RESUMABLE_KEYS`, the digest of the dataset's annotations, the references'
+index): resuming with another one is refused, and ``.run.lock`` keeps a second trainer out of the
+folder (:mod:`mrpe_dr.runs`).
 
 Scale-out: under ``torchrun`` (``WORLD_SIZE > 1``) the model is wrapped in
 DistributedDataParallel (gloo on CPU, nccl on CUDA); each rank takes its own slice of every
@@ -26,6 +29,7 @@ global batch and renders its own F_m; rank 0 writes logs and checkpoints.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import math
 import os
@@ -40,6 +44,8 @@ import numpy as np
 import torch
 import torch.distributed as dist
 
+from . import runs
+from .runs import cli_call
 from .checkpoint import load_checkpoint, save_checkpoint
 from .config import ConfigError, add_config_args, load_config, save_resolved, to_dict
 from .data import bop
@@ -134,7 +140,7 @@ class TrainConfig:
     """Seed of the initialisation, data order and augmentations."""
     device: str = field(default="cpu", metadata={"choices": ("cpu", "cuda")})
     """Torch device; cuda also selects Mitsuba's cuda_ad_rgb variant unless `variant` is set."""
-    variant: str = ""
+    variant: str = field(default="", metadata={"choices": ("", "llvm_ad_rgb", "cuda_ad_rgb")})
     """Mitsuba variant; empty: llvm_ad_rgb on cpu, cuda_ad_rgb on cuda."""
     threads: int = field(default=0, metadata={"min": 0})
     """torch.set_num_threads (0: torch's default)."""
@@ -151,6 +157,11 @@ class TrainConfig:
     """Continue from <out>/last.pt when it exists."""
     progress: bool = True
     """Show a progress bar."""
+
+
+RESUMABLE_KEYS = ("out", "resume", "progress", "threads", "device", "variant", "log_every",
+                  "ckpt_every", "snapshot_every", "optim.steps", "data.num_workers")
+"""Config keys that a resumed run may change (the rest is the run's identity, in run.json)."""
 
 
 # ----------------------------------------------------------------------------------------------
@@ -276,8 +287,9 @@ class Trainer:
         self.distributed = self.world > 1
         if cfg.threads:
             torch.set_num_threads(cfg.threads)
-        if cfg.device == "cuda" and not torch.cuda.is_available():
-            raise ConfigError("key 'device': cuda requested but torch.cuda.is_available() is False")
+        runs.check_device(cfg.device, error=ConfigError)
+        runs.check_variant(cfg.variant or ("cuda_ad_rgb" if cfg.device == "cuda"
+                                           else "llvm_ad_rgb"), error=ConfigError)
         if self.distributed and not dist.is_initialized():
             dist.init_process_group("nccl" if cfg.device == "cuda" else "gloo")
         self.device = torch.device(cfg.device if cfg.device == "cpu"
@@ -393,11 +405,51 @@ class Trainer:
                                            # Dr.Jit's threads do not survive fork()
                                            multiprocessing_context="spawn" if nw else None)
 
+    def identity(self) -> dict:
+        """What a run's checkpoint depends on (:mod:`mrpe_dr.runs`): the config without the keys
+        a resumed run may change (:data:`RESUMABLE_KEYS`), the dataset's annotations of the
+        training split and the references' index."""
+        cfg = to_dict(self.cfg)
+        for k in RESUMABLE_KEYS:
+            node = cfg
+            *parents, last = k.split(".")
+            for p in parents:
+                node = node[p]
+            node.pop(last, None)
+        refs_json = Path(self.refs_dir) / "refs.json"
+        return {"command": "train", "config": cfg, "obj_ids": list(self.obj_ids),
+                "dataset": os.path.abspath(self.cfg.data.dataset),
+                "dataset_digest": runs.dataset_digest(self.cfg.data.dataset, self.cfg.data.split),
+                "refs_sha256": runs.file_sha256(refs_json) if refs_json.is_file() else ""}
+
     def run(self) -> dict:
+        """Train (resuming from ``out/last.pt`` when ``resume``); rank 0 holds ``out/.run.lock``
+        and records the run's identity in ``out/run.json``: a resume with other inputs or
+        settings is refused."""
+        with contextlib.ExitStack() as stack:
+            if self.rank == 0:
+                runs.check_writable_dir(self.out, "out", error=ConfigError)
+                runs.claim_folder(self.out, "train", error=ConfigError)
+                stack.enter_context(runs.RunLock(self.out, ".run.lock", "train",
+                                                 error=ConfigError))
+            return self._run()
+
+    def _run(self) -> dict:
         cfg = self.cfg
         main_rank = self.rank == 0
         ck_path = self.out / "last.pt"
-        if cfg.resume and ck_path.exists():
+        resuming = cfg.resume and ck_path.exists()
+        if main_rank:
+            ident = self.identity()
+            fresh = (f"choose another out=..., or pass resume=false to start over (this "
+                     f"replaces {ck_path})")
+            if resuming:
+                try:
+                    runs.check_identity(self.out, ident, fresh, error=ConfigError)
+                except runs.RunError as e:
+                    raise ConfigError(str(e)) from None
+            runs.write_identity(self.out, ident)
+        if resuming:
             self.load(ck_path)
         if main_rank:
             save_resolved(cfg, self.out)
@@ -482,13 +534,22 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m mrpe_dr.train", description=__doc__.split("\n\n")[0])
     add_config_args(ap, TrainConfig, "configs/train.yaml")
     args = ap.parse_args(argv)
-    try:
+    from .checkpoint import CheckpointError
+    from .refs.render_refs import RefsError
+
+    trainer = None
+
+    def go():
+        nonlocal trainer
         cfg = load_config(TrainConfig, args.config, args.overrides)
         trainer = Trainer(cfg)
-        last = trainer.run()
-    except (ConfigError, bop.BopError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+        return trainer.run()
+
+    rc, last = cli_call(go, (ConfigError, bop.BopError, RefsError, CheckpointError,
+                             runs.RunError), "train")
+    if rc:
+        return rc
+    cfg = trainer.cfg
     if trainer.rank == 0:
         print(json.dumps({k: v for k, v in last.items() if not k.startswith("t_")}))
         print(f"checkpoint: {Path(cfg.out) / 'last.pt'}")

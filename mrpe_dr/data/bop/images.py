@@ -17,7 +17,12 @@ from .files import MM_PER_M, _atomic_write_bytes, _read_bytes
 
 def _imread(path, flags):
     data = _read_bytes(path, "image file")
-    im = cv2.imdecode(np.frombuffer(data, np.uint8), flags)
+    if not data:
+        raise BopError("empty image file (0 bytes; expected a PNG/JPEG file)", path)
+    try:
+        im = cv2.imdecode(np.frombuffer(data, np.uint8), flags)
+    except cv2.error:
+        im = None
     if im is None:
         raise BopError("could not decode image (expected a PNG/JPEG file)", path)
     return im
