@@ -71,6 +71,8 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
+from .precision import compute_scope
+
 __all__ = [
     "ExtractorConfig", "FeatureExtractor", "AdaIN", "adain", "ResNetEncoder", "ConvNeXtEncoder",
     "build_encoder", "load_pretrained_encoder", "convert_convnext_official", "FEATURE_SIZE",
@@ -197,11 +199,11 @@ def adain(x: torch.Tensor, alpha: torch.Tensor, beta: torch.Tensor, eps: float =
     """``alpha * (x - mu(x)) / sigma(x) + beta``; x (B,C,H,W), alpha/beta (B,C) -> (B,C,H,W).
 
     mu, sigma: per-sample per-channel mean and biased std over H,W; sigma = sqrt(var + eps).
+    The normalisation is ``F.instance_norm`` (exactly these statistics; one fused kernel, ~3x
+    faster forward + backward on CPU than the same formula written out with mean and var).
     """
-    mu = x.mean(dim=(2, 3), keepdim=True)
-    var = x.var(dim=(2, 3), keepdim=True, unbiased=False)
-    xn = (x - mu) * torch.rsqrt(var + eps)
-    return alpha[:, :, None, None] * xn + beta[:, :, None, None]
+    xn = F.instance_norm(x, eps=eps)
+    return alpha[:, :, None, None].to(xn.dtype) * xn + beta[:, :, None, None].to(xn.dtype)
 
 
 class AdaIN(nn.Module):
@@ -532,13 +534,26 @@ class FeatureExtractor(nn.Module):
             return [2] + list(self.encoder.strides)
         return list(self.encoder.strides)
 
+    precision: str = "fp32"
+    """Resolved compute precision, 'fp32' or 'bf16' (:mod:`mrpe_dr.model.precision`; set by MRPE)."""
+    channels_last: bool = False
+    """Run the convolutions in NHWC memory order (set by MRPE, with the weights converted)."""
+
     def forward(self, image: torch.Tensor, obj_index: torch.Tensor) -> dict[str, torch.Tensor]:
         cfg = self.cfg
         b, _, h, w = image.shape
         if h != cfg.input_size or w != cfg.input_size:
             raise ValueError(f"FeatureExtractor expects {cfg.input_size}x{cfg.input_size} input "
                              f"(config input_size), got {h}x{w}")
+        with compute_scope(self.precision, image.device):
+            out = self._forward(image, obj_index)
+        return {k: v.float().contiguous() for k, v in out.items()}
+
+    def _forward(self, image: torch.Tensor, obj_index: torch.Tensor) -> dict[str, torch.Tensor]:
+        cfg = self.cfg
         x = (image - self.mean) / self.std
+        if self.channels_last:
+            x = x.contiguous(memory_format=torch.channels_last)
         feats = [f for _, f in self.encoder(x)]
         ab = self.embedding(obj_index) if self.embedding is not None else [None] * 6
         y = feats[self._top]

@@ -26,6 +26,7 @@ import torch.nn as nn
 
 from ..geometry import IDENTITY_6D
 from .extractor import FEATURE_SIZE
+from .precision import compute_scope
 
 __all__ = ["PoseHeadConfig", "PoseHead", "multi_reference_channels", "single_reference_channels",
            "query_feature", "reference_feature", "render_feature"]
@@ -118,10 +119,52 @@ class PoseHead(nn.Module):
             nn.init.zeros_(lin.bias)
         self.register_buffer("identity_6d", torch.tensor(IDENTITY_6D), persistent=False)
 
-    def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    precision: str = "fp32"
+    """Resolved compute precision, 'fp32' or 'bf16' (:mod:`mrpe_dr.model.precision`; set by MRPE)."""
+    channels_last: bool = False
+    """Run the convolutions in NHWC memory order (set by MRPE, with the weights converted)."""
+
+    def forward(self, x: torch.Tensor, refs: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """``x`` (B, in_channels, 64, 64) -> (v_rot (B,6), v_xyz (B,3)); with ``refs``
+        (B,M,C_r,64,64), ``x`` is the query part only and the result is
+        :meth:`forward_pairs` ``(x, refs)``."""
+        if refs is not None:
+            return self.forward_pairs(x, refs)
         if x.shape[1] != self.in_channels or x.shape[-1] != self.feature_size \
                 or x.shape[-2] != self.feature_size:
             raise ValueError(f"PoseHead expects (B,{self.in_channels},{self.feature_size},"
                              f"{self.feature_size}), got {tuple(x.shape)}")
-        h = self.fc(self.convs(x))
-        return self.identity_6d.to(h.dtype) + self.rot(h), self.xyz(h)
+        with compute_scope(self.precision, x.device):
+            if self.channels_last:
+                x = x.contiguous(memory_format=torch.channels_last)
+            return self._out(self.fc(self.convs(x)))
+
+    def forward_pairs(self, q: torch.Tensor, r: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``forward(concat(q, r_i))`` for every pair of a query and its M references, without
+        building the concatenation: q (B,C_q,H,W), r (B,M,C_r,H,W) -> v_rot (B*M,6),
+        v_xyz (B*M,3), rows in (b, i) order.
+
+        The first conv is linear and bias-free, so ``conv([q, r_i]) = conv_q(q) + conv_r(r_i)``
+        with its weight split by input channel: ``conv_q(q)`` runs once per query instead of M
+        times, and the (B*M, C_q+C_r, 64, 64) concatenation is never copied. Same result as
+        ``forward`` up to float rounding."""
+        B, M = r.shape[:2]
+        if q.shape[1] + r.shape[2] != self.in_channels or q.shape[0] != B:
+            raise ValueError(f"PoseHead.forward_pairs: q {tuple(q.shape)} and r {tuple(r.shape)} "
+                             f"do not make (B*M,{self.in_channels},...) pairs")
+        conv0 = self.convs[0]
+        cq = q.shape[1]
+        with compute_scope(self.precision, q.device):
+            rf = r.flatten(0, 1)
+            if self.channels_last:
+                q = q.contiguous(memory_format=torch.channels_last)
+                rf = rf.contiguous(memory_format=torch.channels_last)
+            kw = dict(stride=conv0.stride, padding=conv0.padding)
+            yq = torch.nn.functional.conv2d(q, conv0.weight[:, :cq], **kw)
+            yr = torch.nn.functional.conv2d(rf, conv0.weight[:, cq:], **kw)
+            y = (yr.unflatten(0, (B, M)) + yq[:, None]).flatten(0, 1)
+            return self._out(self.fc(self.convs[1:](y)))
+
+    def _out(self, h: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        rot, xyz = self.rot(h).float(), self.xyz(h).float()
+        return self.identity_6d.to(rot.dtype) + rot, xyz

@@ -47,6 +47,7 @@ from ..geometry import (decode_positional_encoding, decode_positional_encoding_i
                         object_ray_directions, plain_update, positional_encoding,
                         positional_encoding_image, untangled_update)
 from .extractor import FEATURE_SIZE, FEATURE_TYPES, ExtractorConfig, FeatureExtractor
+from .precision import PRECISIONS, resolve_precision
 from .heads import (PoseHead, PoseHeadConfig, multi_reference_channels, query_feature,
                     reference_feature, render_feature, single_reference_channels)
 
@@ -222,7 +223,20 @@ class ReferenceBank:
                    *(torch.stack([torch.as_tensor(per_object[i][k]).float() for i in ids]) for k in _BANK_FIELDS))
 
     def features(self, obj_index: torch.Tensor, feature: str = "pe", n_freqs: int = 5) -> torch.Tensor:
-        """``F_r`` of the samples' objects: obj_index (B,) -> (B,M,C_g+5,64,64)."""
+        """``F_r`` of the samples' objects: obj_index (B,) -> (B,M,C_g+5,64,64).
+
+        The references are constant, so ``F_r`` of every row is encoded once per (feature, N)
+        and kept (O*M*(C_g+5)*64*64 floats, ~20 MB for 9 objects, M = 4, N = 5); a call only
+        gathers the rows. The bank's tensors must not be changed in place after the first call
+        (``to``/``select``/``with_colors`` return new banks with their own cache)."""
+        cache = self.__dict__.setdefault("_features_cache", {})
+        key = (feature, int(n_freqs))
+        if key not in cache:
+            rows = torch.arange(self.obj_ids.shape[0], device=self.R.device)
+            cache[key] = self._encode_features(rows, feature, n_freqs)
+        return cache[key][obj_index.to(self.R.device)]
+
+    def _encode_features(self, obj_index: torch.Tensor, feature: str, n_freqs: int) -> torch.Tensor:
         coords = self.coords[obj_index]
         rays = None
         if needs_rays(feature):
@@ -251,10 +265,17 @@ class MRPEConfig:
     n_iters_test: int = 4
     """Single-reference refinement iterations in eval mode (paper: 2 saturate; default 4, the
     paper's test-time setting)."""
+    precision: str = field(default="fp32", metadata={"choices": PRECISIONS})
+    """Compute precision of the extractor and heads: 'fp32', 'bf16' (autocast mixed precision)
+    or 'auto' (bf16 where the CPU/GPU runs it in hardware); see mrpe_dr.model.precision."""
+    channels_last: bool = False
+    """NHWC memory order for the convolutions (faster with oneDNN on CPU); same results."""
 
     def validate(self) -> None:
         self.extractor.validate()
         self.head.validate()
+        if self.precision not in PRECISIONS:
+            raise ValueError(f"key 'precision': expected one of {list(PRECISIONS)}, got {self.precision!r}")
         if self.n_iters_train < 0 or self.n_iters_test < 0:
             raise ValueError("keys 'n_iters_train', 'n_iters_test' must be >= 0")
 
@@ -271,6 +292,20 @@ class MRPE(nn.Module):
         self.extractor = FeatureExtractor(cfg.extractor)
         self.multi_head = PoseHead(multi_reference_channels(g), cfg.head)
         self.single_head = PoseHead(single_reference_channels(g), cfg.head)
+        if cfg.channels_last:
+            self.to(memory_format=torch.channels_last)
+        self._compute_device: str | None = None
+        self.set_compute_device(torch.device("cpu"))
+
+    def set_compute_device(self, device: torch.device) -> str:
+        """Resolve ``cfg.precision`` for ``device`` and hand it (and ``channels_last``) to the
+        extractor and the heads; returns the resolved precision. Called by ``forward``."""
+        if self._compute_device != device.type:
+            p = resolve_precision(self.cfg.precision, device)
+            for m in (self.extractor, self.multi_head, self.single_head):
+                m.precision, m.channels_last = p, self.cfg.channels_last
+            self._compute_device = device.type
+        return self.extractor.precision
 
     def encode(self, coords: torch.Tensor, mask: torch.Tensor, R: torch.Tensor | None = None,
                K: torch.Tensor | None = None, color: torch.Tensor | None = None) -> torch.Tensor:
@@ -302,6 +337,7 @@ class MRPE(nn.Module):
         if K_q.shape != (B, 3, 3):
             raise ValueError(f"K_q must be (B,3,3) = {(B, 3, 3)}, got {tuple(K_q.shape)}")
         obj_index = obj_index.to(device=image.device, dtype=torch.long)
+        self.set_compute_device(image.device)
         ext = self.extractor(image, obj_index)
         F_q = query_feature(ext["G"], ext["E"], resize_to_features(image, S), ext["mask_visib"],
                             ext["mask"])  # (B, 2C_g+5, 64, 64)
@@ -313,8 +349,8 @@ class MRPE(nn.Module):
         K_r = refs.K[refs_idx].to(image)
         M = R_r.shape[1]
         F_r = refs.features(refs_idx, self.cfg.extractor.feature, self.cfg.extractor.n_freqs).to(image)
-        x = torch.cat((F_q[:, None].expand(B, M, *F_q.shape[1:]), F_r), dim=2).flatten(0, 1)
-        v_rot, v_xyz = self.multi_head(x)
+        # = multi_head(concat(F_q, F_r^i)) for each i, without copying F_q M times
+        v_rot, v_xyz = self.multi_head(F_q, F_r)
         v_rot, v_xyz = v_rot.view(B, M, 6), v_xyz.view(B, M, 3)
         R_c, t_c = untangled_update(v_rot, v_xyz, R_r, t_r, K_r, K_q[:, None], S)
 

@@ -55,3 +55,27 @@ def test_config_validation():
         PoseHead(10, PoseHeadConfig(conv_widths=(8, 12, 16), groups=8))
     with pytest.raises(ValueError, match="conv_widths"):
         PoseHead(10, PoseHeadConfig(conv_widths=(8, 16)))
+
+
+def test_forward_pairs_equals_the_concatenation():
+    """The split first conv (query part once, reference part per pair) is forward(concat)."""
+    from mrpe_dr.model import PoseHead, PoseHeadConfig
+
+    torch.manual_seed(0)
+    head = PoseHead(13 + 7, PoseHeadConfig(conv_widths=(8, 8, 16), fc_dims=(16, 16), groups=4))
+    for lin in (head.rot, head.xyz):  # non-zero outputs, so the comparison means something
+        torch.nn.init.normal_(lin.weight, std=0.1)
+    q = torch.randn(3, 13, 64, 64, dtype=torch.float64)
+    r = torch.randn(3, 4, 7, 64, 64, dtype=torch.float64)
+    head = head.double()
+    x = torch.cat((q[:, None].expand(3, 4, 13, 64, 64), r), dim=2).flatten(0, 1)
+    a_rot, a_xyz = head(x)
+    b_rot, b_xyz = head(q, r)
+    assert b_rot.shape == (12, 6) and b_xyz.shape == (12, 3)
+    assert torch.allclose(a_rot, b_rot, atol=1e-10) and torch.allclose(a_xyz, b_xyz, atol=1e-10)
+    # gradients too: the weight split is a view of the one conv weight
+    ga = torch.autograd.grad(a_rot.sum() + a_xyz.sum(), head.convs[0].weight)[0]
+    gb = torch.autograd.grad(b_rot.sum() + b_xyz.sum(), head.convs[0].weight)[0]
+    assert torch.allclose(ga, gb, atol=1e-9)
+    with pytest.raises(ValueError, match="pairs"):
+        head(q, r[:, :, :5])
