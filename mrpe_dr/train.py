@@ -118,6 +118,14 @@ class OptimConfig:
     """Final learning rate of the cosine, relative to lr."""
     grad_clip: float = 10.0
     """Clip the gradient norm to this (0: off)."""
+    extractor_warmup: float = field(default=0.0, metadata={"min": 0.0, "max": 1.0})
+    """Share of training (of `steps`, or of the time budget) that trains the extractor alone on
+    the feature losses lambda (L_G + L_E + L_M) before the joint training; the pose heads are
+    not run then (cheaper steps). 0: joint training from the start (the paper)."""
+    time_budget_min: float = field(default=0.0, metadata={"min": 0.0})
+    """Train for this many minutes of step wall time (kept across resumes) and run the warm-up +
+    cosine schedule over that time instead of over `steps` (which stays an upper bound); 0: off.
+    For comparisons at equal wall-clock (bench/learning_speed.py)."""
 
 
 @dataclass
@@ -160,7 +168,8 @@ class TrainConfig:
 
 
 RESUMABLE_KEYS = ("out", "resume", "progress", "threads", "device", "variant", "log_every",
-                  "ckpt_every", "snapshot_every", "optim.steps", "data.num_workers")
+                  "ckpt_every", "snapshot_every", "optim.steps", "optim.time_budget_min",
+                  "data.num_workers")
 """Config keys that a resumed run may change (the rest is the run's identity, in run.json)."""
 
 
@@ -265,13 +274,22 @@ class _Timer:
         return out
 
 
-def lr_lambda(cfg: OptimConfig):
-    def f(step: int) -> float:
-        if step < cfg.warmup_steps:
-            return (step + 1) / (cfg.warmup_steps + 1)
+def lr_factor(cfg: OptimConfig, step: int, time_frac: float | None = None) -> float:
+    """Learning rate / ``cfg.lr`` at ``step``: linear warm-up over ``warmup_steps``, then a cosine
+    from 1 to ``min_lr_ratio``; its progress is the step's share of ``steps - warmup_steps``, or,
+    when ``time_frac`` (the elapsed share of the time budget, in [0, 1]) is given, that share."""
+    if step < cfg.warmup_steps:
+        return (step + 1) / (cfg.warmup_steps + 1)
+    if time_frac is None:
         p = min(1.0, (step - cfg.warmup_steps) / max(1, cfg.steps - cfg.warmup_steps))
-        return cfg.min_lr_ratio + (1 - cfg.min_lr_ratio) * 0.5 * (1 + math.cos(math.pi * p))
-    return f
+    else:
+        p = min(1.0, max(0.0, float(time_frac)))
+    return cfg.min_lr_ratio + (1 - cfg.min_lr_ratio) * 0.5 * (1 + math.cos(math.pi * p))
+
+
+def lr_lambda(cfg: OptimConfig):
+    """``step -> lr_factor(cfg, step)`` for ``LambdaLR`` (the step-based schedule)."""
+    return lambda step: lr_factor(cfg, step)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -331,6 +349,8 @@ class Trainer:
                                      weight_decay=cfg.optim.weight_decay)
         self.sched = torch.optim.lr_scheduler.LambdaLR(self.opt, lr_lambda(cfg.optim))
         self.step = 0
+        self.train_time = 0.0  # summed step wall time (s), kept in the checkpoint
+        self.clock = time.perf_counter  # the clock of the step times and the time budget
         self.out = Path(cfg.out)
         self.timer = _Timer()
         self.timer.hook(self.model.extractor, "extractor")
@@ -353,7 +373,8 @@ class Trainer:
         st = {"model": self.model.state_dict(), "model_config": to_dict(self.cfg.model),
               "obj_ids": list(self.obj_ids), "n_freqs": self.cfg.model.extractor.n_freqs,
               "feature": self.cfg.model.extractor.feature, "refs_dir": self.refs_dir,
-              "dataset": self.cfg.data.dataset, "config": to_dict(self.cfg), "step": self.step}
+              "dataset": self.cfg.data.dataset, "config": to_dict(self.cfg), "step": self.step,
+              "train_time_s": self.train_time}
         if not weights_only:
             st.update(optimizer=self.opt.state_dict(), scheduler=self.sched.state_dict())
         return st
@@ -367,6 +388,7 @@ class Trainer:
         self.opt.load_state_dict(ck["optimizer"])
         self.sched.load_state_dict(ck["scheduler"])
         self.step = int(ck["step"])
+        self.train_time = float(ck.get("train_time_s", 0.0))
 
     # -- one step ----------------------------------------------------------------------------
     def train_step(self, batch: dict) -> dict:
@@ -384,16 +406,68 @@ class Trainer:
         target = {"G": self.model.encode(gt["coords"], gt["mask"], b["R"], b["K"], gt.get("color")), "mask_visib": modal,
                   "mask": gt["mask"], "R": b["R"], "t": b["t"], "K": b["K"],
                   "diameter": self.diameters.to(dev)[oi]}
-        out = self.net(image, oi, b["K"], self.refs, render_fn=self.render)
-        loss, parts = self.criterion(out, target, self.sym_R.to(dev)[oi], self.sym_t.to(dev)[oi])
+        gw = self.feature_weights()
+        if gw is not None:
+            target["G_weight"] = gw.to(dev)
+        warm = self.in_extractor_warmup()
+        if warm:
+            ext = self.model.extractor(image, oi)
+            loss, parts = self.criterion.features_only(ext, target)
+        else:
+            out = self.net(image, oi, b["K"], self.refs, render_fn=self.render)
+            loss, parts = self.criterion(out, target, self.sym_R.to(dev)[oi], self.sym_t.to(dev)[oi])
         with self.timer.scope("backward"):
             self.opt.zero_grad(set_to_none=True)
             loss.backward()
+            if warm and self.distributed:  # the extractor ran outside DDP: average by hand
+                for p in self.model.extractor.parameters():
+                    if p.grad is not None:
+                        dist.all_reduce(p.grad)
+                        p.grad /= self.world
             if cfg.optim.grad_clip > 0:
                 torch.nn.utils.clip_grad_norm_(self.model.parameters(), cfg.optim.grad_clip)
             self.opt.step()
             self.sched.step()
         return parts
+
+    def set_time_lr(self) -> None:
+        """With a time budget, the learning rate of the next step from the elapsed share of the
+        budget (overrides what LambdaLR set from the step)."""
+        if self.cfg.optim.time_budget_min > 0:
+            f = lr_factor(self.cfg.optim, self.step, self.time_frac())
+            for g in self.opt.param_groups:
+                g["lr"] = g["initial_lr"] * f
+
+    # -- schedule ----------------------------------------------------------------------------
+    def time_frac(self) -> float | None:
+        """Elapsed share of the time budget (None without one)."""
+        budget = 60.0 * self.cfg.optim.time_budget_min
+        return min(1.0, self.train_time / budget) if budget > 0 else None
+
+    def progress(self) -> float:
+        """Share of training done: of the time budget if there is one, else of ``steps``."""
+        tf = self.time_frac()
+        return tf if tf is not None else self.step / self.cfg.optim.steps
+
+    def feature_weights(self) -> torch.Tensor | None:
+        """Channel weights of L_G / L_E now (feature 'pe' with ``loss.pe_freq_weights`` or
+        ``loss.pe_curriculum``), None when all are equal."""
+        lc, e = self.cfg.loss, self.cfg.model.extractor
+        if e.feature != "pe" or (lc.pe_freq_weights is None and lc.pe_curriculum <= 0):
+            return None
+        from .model.losses import pe_channel_weights, pe_frequency_weights
+
+        return pe_channel_weights(pe_frequency_weights(e.n_freqs, self.progress(), lc.pe_curriculum,
+                                                       lc.pe_freq_weights))
+
+    def in_extractor_warmup(self) -> bool:
+        """Whether this step trains the extractor alone (``optim.extractor_warmup``)."""
+        return self.progress() < self.cfg.optim.extractor_warmup
+
+    def finished(self) -> bool:
+        """``steps`` reached, or the time budget spent."""
+        tf = self.time_frac()
+        return self.step >= self.cfg.optim.steps or (tf is not None and tf >= 1.0)
 
     def loader(self, start: int):
         sampler = StepSampler(len(self.dataset), self.cfg.optim.batch_size, self.cfg.optim.steps,
@@ -460,27 +534,39 @@ class Trainer:
         if main_rank and cfg.progress:
             from tqdm import tqdm
 
-            bar = tqdm(total=cfg.optim.steps, initial=self.step, desc="train", dynamic_ncols=True)
+            if cfg.optim.time_budget_min > 0:  # a bar over the budget's seconds
+                bar = tqdm(total=round(60 * cfg.optim.time_budget_min), initial=round(self.train_time),
+                           desc="train (s)", dynamic_ncols=True)
+            else:
+                bar = tqdm(total=cfg.optim.steps, initial=self.step, desc="train", dynamic_ncols=True)
         last = {}
-        while self.step < cfg.optim.steps:
-            t0 = time.perf_counter()
+        while not self.finished():
+            t0 = self.clock()
             with self.timer.scope("data"):
                 batch = next(it)
             parts = self.train_step(batch)
             self.step += 1
-            dt = time.perf_counter() - t0
+            dt = self.clock() - t0
+            if self.distributed:  # every rank must stop at the same step
+                t = torch.tensor([dt], dtype=torch.float64)
+                dist.all_reduce(t, op=dist.ReduceOp.MAX)
+                dt = float(t)
+            self.train_time += dt
+            self.set_time_lr()
             times = self.timer.pop()
-            last = {"step": self.step, "lr": self.sched.get_last_lr()[0], "s_per_step": dt,
-                    **parts, **{f"t_{k}": v for k, v in times.items()}}
+            last = {"step": self.step, "lr": self.opt.param_groups[0]["lr"], "s_per_step": dt,
+                    "train_time_s": self.train_time, **parts, **{f"t_{k}": v for k, v in times.items()}}
             if main_rank:
                 if bar is not None:
-                    bar.update(1)
+                    bar.update(1 if cfg.optim.time_budget_min <= 0
+                               else round(self.train_time) - bar.n)
                     bar.set_postfix(loss=f"{parts['total']:.3f}", feat=f"{parts['feat']:.3f}",
                                     cand=f"{parts['pose_candidates']:.3f}",
                                     ref=f"{parts['pose_refined']:.3f}", s_step=f"{dt:.2f}")
-                if self.step % cfg.log_every == 0 or self.step == cfg.optim.steps:
+                done = self.finished()
+                if self.step % cfg.log_every == 0 or done:
                     _append_jsonl(self.out / "log.jsonl", last)
-                if self.step % cfg.ckpt_every == 0 or self.step == cfg.optim.steps:
+                if self.step % cfg.ckpt_every == 0 or done:
                     save_checkpoint(ck_path, self.state())
                     _plot(self.out)
                 if cfg.snapshot_every and self.step % cfg.snapshot_every == 0:

@@ -33,7 +33,8 @@ import torch
 from ..geometry import grid_loss
 from .extractor import FEATURE_SIZE
 
-__all__ = ["LossConfig", "masked_l1", "feature_losses", "pose_loss", "mrpe_loss", "MRPELoss"]
+__all__ = ["LossConfig", "masked_l1", "feature_losses", "feature_loss", "pose_loss", "mrpe_loss",
+           "MRPELoss", "pe_frequency_weights", "pe_channel_weights"]
 
 
 @dataclass
@@ -50,34 +51,84 @@ class LossConfig:
     """Grid lattice per side (paper: 4)."""
     grid_n_z: int = 2
     """Grid points per ray (paper: 2)."""
+    pe_freq_weights: tuple[float, ...] | None = None
+    """Feature 'pe': weight of each frequency 2^0..2^(N-1) in L_G and L_E (N values); None: all 1
+    (the paper)."""
+    pe_curriculum: float = 0.0
+    """Feature 'pe': coarse-to-fine curriculum, the share of training over which the frequencies
+    2^1..2^(N-1) are ramped in one after the other (2^0 from the start; see
+    :func:`pe_frequency_weights`); 0: off (the paper)."""
+
+    def __post_init__(self) -> None:
+        if self.pe_freq_weights is not None:
+            self.pe_freq_weights = tuple(float(w) for w in self.pe_freq_weights)
 
     def validate(self) -> None:
         if self.lambda_feat < 0 or self.w_candidates < 0 or self.w_refined < 0:
             raise ValueError("keys 'lambda_feat', 'w_candidates', 'w_refined' must be >= 0")
+        if self.pe_freq_weights is not None and (min(self.pe_freq_weights, default=0) < 0
+                                                 or sum(self.pe_freq_weights) <= 0):
+            raise ValueError("key 'pe_freq_weights': need non-negative weights, not all 0")
+        if not 0.0 <= self.pe_curriculum <= 1.0:
+            raise ValueError(f"key 'pe_curriculum': expected a share in [0, 1], got {self.pe_curriculum}")
         if self.grid_n_xy < 1 or self.grid_n_z < 1:
             raise ValueError("keys 'grid_n_xy', 'grid_n_z' must be >= 1")
 
 
-def masked_l1(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+def masked_l1(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor,
+              weight: torch.Tensor | None = None) -> torch.Tensor:
     """Mean |pred - target| over masked pixels and channels: (B,C,H,W),(B,C,H,W),(B,1,H,W) -> ().
 
-    ``sum(mask * |pred - target|) / (C * sum(mask))`` (0 when the mask is empty).
+    ``sum(mask * |pred - target|) / (C * sum(mask))`` (0 when the mask is empty). With channel
+    weights ``weight`` (C,): ``sum(mask * w_c |pred - target|) / (sum(w) * sum(mask))``, the
+    weighted mean (equal to the plain one for equal weights).
     """
     m = mask.to(pred.dtype)
-    num = (m * (pred - target).abs()).sum()
-    den = m.sum() * pred.shape[1]
-    return num / den.clamp_min(1.0)
+    d = (pred - target).abs()
+    if weight is None:
+        return (m * d).sum() / (m.sum() * pred.shape[1]).clamp_min(1.0)
+    w = weight.to(pred).reshape(1, -1, 1, 1)
+    return (m * d * w).sum() / (m.sum() * w.sum()).clamp_min(1e-12)
+
+
+def pe_frequency_weights(n_freqs: int, progress: float = 1.0, curriculum: float = 0.0,
+                         base=None) -> torch.Tensor:
+    """Weights (n_freqs,) of the PE frequencies 2^0..2^(N-1) at a share ``progress`` of training.
+
+    Without a curriculum (``curriculum = 0``) they are ``base`` (default all 1). With one,
+    frequency 2^k (k >= 1) is ramped in linearly over its own slot of the first ``curriculum``
+    share of training: ``w_k = base_k * clamp(p (N - 1) / curriculum - (k - 1), 0, 1)``, so 2^1
+    goes 0 -> 1 while ``p`` goes 0 -> curriculum / (N - 1), then 2^2, ...; every weight is full
+    from ``p = curriculum`` on; 2^0 is always full (coarse-to-fine PE, as in BARF / Nerfies).
+    """
+    b = torch.ones(n_freqs) if base is None else torch.as_tensor(base, dtype=torch.float32)
+    if b.shape != (n_freqs,):
+        raise ValueError(f"pe_freq_weights: need {n_freqs} values (one per frequency), got {tuple(b.shape)}")
+    if curriculum <= 0 or n_freqs == 1:
+        return b.clone().float()
+    k = torch.arange(n_freqs, dtype=torch.float32)
+    ramp = (float(progress) * (n_freqs - 1) / curriculum - (k - 1)).clamp(0.0, 1.0)
+    ramp[0] = 1.0
+    return (b * ramp).float()
+
+
+def pe_channel_weights(freq_weights: torch.Tensor, dim: int = 3) -> torch.Tensor:
+    """Per-channel weights (2 dim N,) of a PE image from per-frequency ones (N,), in the channel
+    layout of :func:`mrpe_dr.geometry.positional_encoding` (2 dim channels per frequency)."""
+    return freq_weights.repeat_interleave(2 * dim)
 
 
 def feature_losses(G: torch.Tensor, E: torch.Tensor, mask_visib: torch.Tensor, mask: torch.Tensor,
-                   G_gt: torch.Tensor, mask_visib_gt: torch.Tensor, mask_gt: torch.Tensor):
+                   G_gt: torch.Tensor, mask_visib_gt: torch.Tensor, mask_gt: torch.Tensor,
+                   G_weight: torch.Tensor | None = None):
     """``(L_G, L_E, L_M)`` (three scalars) from predictions and 64x64 targets.
 
     G, E, G_gt (B,C_g,64,64); mask_visib, mask (B,1,64,64) probabilities; mask_visib_gt, mask_gt
-    (B,1,64,64) in {0,1} (modal, amodal).
+    (B,1,64,64) in {0,1} (modal, amodal); ``G_weight`` (C_g,) optional channel weights of L_G and
+    L_E (:func:`masked_l1`).
     """
-    L_G = masked_l1(G, G_gt, mask_visib_gt)
-    L_E = masked_l1(E, (G.detach() - G_gt).abs(), mask_visib_gt)
+    L_G = masked_l1(G, G_gt, mask_visib_gt, G_weight)
+    L_E = masked_l1(E, (G.detach() - G_gt).abs(), mask_visib_gt, G_weight)
     L_M = (mask_visib - mask_visib_gt.to(mask_visib)).abs().mean() + \
         (mask - mask_gt.to(mask)).abs().mean()
     return L_G, L_E, L_M
@@ -123,7 +174,8 @@ def mrpe_loss(out: dict, target: dict, cfg: LossConfig | None = None,
             refined).
         target: ``G`` (B,C_g,64,64) (``MRPE.encode(coords_gt, mask_gt)``), ``mask_visib``,
             ``mask`` (B,1,64,64), ``R`` (B,3,3), ``t`` (B,3) metres, ``K`` (B,3,3) of the 64x64
-            crop, ``diameter`` (B,) metres.
+            crop, ``diameter`` (B,) metres; optionally ``G_weight`` (C_g,), channel weights of L_G
+            and L_E (the PE frequency weights / curriculum).
         sym_R, sym_t: optional symmetry transforms, see the module docstring.
     Returns:
         ``(total (), parts)`` with parts a dict of floats: L_G, L_E, L_M, feat (= lambda x sum),
@@ -131,7 +183,7 @@ def mrpe_loss(out: dict, target: dict, cfg: LossConfig | None = None,
     """
     cfg = cfg or LossConfig()
     L_G, L_E, L_M = feature_losses(out["G"], out["E"], out["mask_visib"], out["mask"], target["G"],
-                                   target["mask_visib"], target["mask"])
+                                   target["mask_visib"], target["mask"], target.get("G_weight"))
     feat = cfg.lambda_feat * (L_G + L_E + L_M)
     kw = dict(diameter=target["diameter"], crop_size=FEATURE_SIZE, sym_R=sym_R, sym_t=sym_t,
               n_xy=cfg.grid_n_xy, n_z=cfg.grid_n_z)
@@ -150,6 +202,23 @@ def mrpe_loss(out: dict, target: dict, cfg: LossConfig | None = None,
     return total, parts
 
 
+def feature_loss(ext: dict, target: dict, cfg: LossConfig | None = None):
+    """The feature part ``lambda (L_G + L_E + L_M)`` alone, for training the extractor by itself.
+
+    ``ext``: the extractor's output (G, E, mask_visib, mask); ``target``: as for :func:`mrpe_loss`
+    (only G, mask_visib, mask are used). Returns ``(total (), parts)`` with the keys of
+    :func:`mrpe_loss` (the pose parts 0).
+    """
+    cfg = cfg or LossConfig()
+    L_G, L_E, L_M = feature_losses(ext["G"], ext["E"], ext["mask_visib"], ext["mask"], target["G"],
+                                   target["mask_visib"], target["mask"], target.get("G_weight"))
+    feat = cfg.lambda_feat * (L_G + L_E + L_M)
+    parts = dict(L_G=float(L_G.detach()), L_E=float(L_E.detach()), L_M=float(L_M.detach()),
+                 feat=float(feat.detach()), pose_candidates=0.0, pose_refined=0.0,
+                 total=float(feat.detach()))
+    return feat, parts
+
+
 class MRPELoss:
     """``MRPELoss(cfg)(out, target, sym_R=None, sym_t=None) -> (total, parts)``; see :func:`mrpe_loss`."""
 
@@ -159,3 +228,7 @@ class MRPELoss:
 
     def __call__(self, out: dict, target: dict, sym_R=None, sym_t=None):
         return mrpe_loss(out, target, self.cfg, sym_R, sym_t)
+
+    def features_only(self, ext: dict, target: dict):
+        """:func:`feature_loss` with this loss's weights."""
+        return feature_loss(ext, target, self.cfg)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import pytest
 import torch
 
 from mrpe_dr.geometry import axis_angle_to_matrix, grid_loss, random_rotations
@@ -130,3 +131,44 @@ def test_total_loss_zero_for_perfect_predictions_and_sums():
     total, parts = mrpe_loss(out, target, LossConfig(lambda_feat=20.0))
     torch.testing.assert_close(total, 20 * m_err, atol=1e-5, rtol=1e-5)
     assert parts["L_M"] > 0 and parts["L_G"] == 0
+
+
+def test_weighted_masked_l1_hand_worked():
+    from mrpe_dr.model.losses import masked_l1
+
+    pred = torch.zeros(1, 2, 2, 2)
+    tgt = torch.zeros(1, 2, 2, 2)
+    tgt[0, 0] = 1.0   # channel 0 off by 1 everywhere
+    tgt[0, 1] = 3.0   # channel 1 off by 3 everywhere
+    mask = torch.tensor([[[[1.0, 0.0], [1.0, 0.0]]]])
+    assert float(masked_l1(pred, tgt, mask)) == pytest.approx(2.0)
+    assert float(masked_l1(pred, tgt, mask, torch.tensor([1.0, 1.0]))) == pytest.approx(2.0)
+    assert float(masked_l1(pred, tgt, mask, torch.tensor([1.0, 0.0]))) == pytest.approx(1.0)
+    assert float(masked_l1(pred, tgt, mask, torch.tensor([1.0, 3.0]))) == pytest.approx((1 + 9) / 4)
+    assert float(masked_l1(pred, tgt, torch.zeros_like(mask), torch.tensor([1.0, 3.0]))) == 0.0
+
+
+def test_pe_frequency_curriculum_hand_worked():
+    from mrpe_dr.model.losses import pe_channel_weights, pe_frequency_weights
+
+    w = lambda p: pe_frequency_weights(5, p, curriculum=0.4).tolist()  # noqa: E731
+    # 4 ramped frequencies, each over a slot of 0.4 / 4 = 0.1 of training
+    assert w(0.0) == [1, 0, 0, 0, 0]
+    assert w(0.05) == pytest.approx([1, 0.5, 0, 0, 0])
+    assert w(0.1) == pytest.approx([1, 1, 0, 0, 0])
+    assert w(0.25) == pytest.approx([1, 1, 1, 0.5, 0])
+    assert w(0.4) == w(0.9) == [1, 1, 1, 1, 1]
+    assert pe_frequency_weights(3, 0.0).tolist() == [1, 1, 1]              # no curriculum
+    assert pe_frequency_weights(3, 0.0, 0.5, base=[2, 1, 0.5]).tolist() == [2, 0, 0]
+    assert pe_frequency_weights(3, 1.0, 0.5, base=[2, 1, 0.5]).tolist() == [2, 1, 0.5]
+    with pytest.raises(ValueError, match="one per frequency"):
+        pe_frequency_weights(3, 0.5, base=[1, 1])
+    cw = pe_channel_weights(torch.tensor([1.0, 0.5]))
+    assert cw.tolist() == [1] * 6 + [0.5] * 6  # 3 sines + 3 cosines per frequency
+
+
+def test_loss_config_refuses_bad_frequency_weights():
+    with pytest.raises(ValueError, match="pe_curriculum"):
+        LossConfig(pe_curriculum=1.5).validate()
+    with pytest.raises(ValueError, match="pe_freq_weights"):
+        LossConfig(pe_freq_weights=(0.0, 0.0)).validate()
