@@ -54,6 +54,18 @@ bench-lmo *ARGS: (bench-lm ARGS)
 bench-ycbv *ARGS:
     @if [ -d ../shared/data/ycbv_models ]; then {{python}} -m mrpe_dr.demo --data data/bench_ycbv --out runs/bench_ycbv --synth-config configs/bench/synth_ycbv.yaml --train-config configs/bench/train_ycbv.yaml {{ARGS}}; else echo "bench-ycbv: skipped, ../shared/data/ycbv_models is absent"; fi
 
+# benchmark run on one asymmetric object (the drill) in every image: synth (2000 images) -> refs -> train (~2 h) -> eval
+bench-one *ARGS:
+    {{python}} -m mrpe_dr.demo --data data/bench_one --out runs/bench_one --synth-config configs/bench/synth_one.yaml --train-config configs/bench/train_one.yaml {{ARGS}}
+
+# learning per wall-clock: train NAME for --minutes (default 20) on the demo data, then G_q and ADD(-S) on fixed test data: just learning-speed --name X [--minutes M] [key=value ...]
+learning-speed *ARGS:
+    {{python}} bench/learning_speed.py {{ARGS}}
+
+# where a training step's time goes: torch.profiler, FLOPs per sample, GFLOP/s (needs the demo data)
+profile-step *ARGS:
+    {{python}} bench/profile_step.py {{ARGS}}
+
 # one of the paper's ablations on the demo data (after `just demo`, the baseline): just ablation NAME [key=value ...]
 ablation NAME *ARGS:
     {{python}} bench/ablations.py run {{NAME}} {{ARGS}}
