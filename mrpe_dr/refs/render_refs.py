@@ -61,7 +61,6 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-import struct
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal
@@ -188,40 +187,11 @@ def carved_mesh_path(out_dir, obj_id: int) -> Path:
 # ---------------------------------------------------------------------------------------------
 
 def image_size(path) -> tuple[int, int]:
-    """``(width, height)`` of a PNG or JPEG read from its header (falls back to decoding)."""
-    p = os.fspath(path)
-    try:
-        with open(p, "rb") as f:
-            head = f.read(32)
-            if head[:8] == b"\x89PNG\r\n\x1a\n" and head[12:16] == b"IHDR":
-                w, h = struct.unpack(">II", head[16:24])
-                return int(w), int(h)
-            if head[:2] == b"\xff\xd8":
-                f.seek(2)
-                while True:
-                    b = f.read(1)
-                    while b and b != b"\xff":
-                        b = f.read(1)
-                    while b == b"\xff":
-                        b = f.read(1)
-                    if not b:
-                        break
-                    marker = b[0]
-                    if marker in (0xD8, 0x01) or 0xD0 <= marker <= 0xD7:
-                        continue
-                    seg = f.read(2)
-                    if len(seg) < 2:
-                        break
-                    length = struct.unpack(">H", seg)[0]
-                    if 0xC0 <= marker <= 0xCF and marker not in (0xC4, 0xC8, 0xCC):
-                        data = f.read(5)
-                        h, w = struct.unpack(">HH", data[1:5])
-                        return int(w), int(h)
-                    f.seek(length - 2, 1)
-    except OSError as e:
-        raise bop.BopError(f"cannot read image: {e}", p) from e
-    im = bop.load_image(p)
-    return im.shape[1], im.shape[0]
+    """``(width, height)`` of a PNG or JPEG read from its header (falls back to decoding):
+    :func:`mrpe_dr.data.validate.image_size`."""
+    from ..data.validate import image_size as _size
+
+    return _size(path)
 
 
 def _file_record(path, cache: dict) -> dict:
