@@ -76,6 +76,9 @@ class DataConfig:
     """Box the zoom-in is built from (bbox_visib: what a detector sees)."""
     num_workers: int = field(default=1, metadata={"min": 0})
     """DataLoader worker processes (0: load in the main process; workers are spawned)."""
+    image_cache_mb: float = field(default=2048.0, metadata={"min": 0.0})
+    """Decoded training images kept in memory by the data loader (MB, per worker; 0: decode every
+    time). A 640x480 image is 0.9 MB: the demo's 500 images fit in 460 MB."""
     max_samples: int = field(default=0, metadata={"min": 0})
     """Use only the first N training instances (0: all); for overfitting checks."""
 
@@ -169,7 +172,7 @@ class TrainConfig:
 
 RESUMABLE_KEYS = ("out", "resume", "progress", "threads", "device", "variant", "log_every",
                   "ckpt_every", "snapshot_every", "optim.steps", "optim.time_budget_min",
-                  "data.num_workers")
+                  "data.num_workers", "data.image_cache_mb")
 """Config keys that a resumed run may change (the rest is the run's identity, in run.json)."""
 
 
@@ -321,7 +324,8 @@ class Trainer:
             min_visib_fract=cfg.data.min_visib_fract, bbox_key=cfg.data.bbox_key, train=True,
             dzi_shift=cfg.aug.dzi_shift if cfg.aug.dzi else 0.0,
             dzi_scale=cfg.aug.dzi_scale if cfg.aug.dzi else 0.0,
-            color_jitter=cfg.aug.color_strength if cfg.aug.color else 0.0, seed=cfg.seed)
+            color_jitter=cfg.aug.color_strength if cfg.aug.color else 0.0, seed=cfg.seed,
+            cache_mb=cfg.data.image_cache_mb)
         if cfg.data.max_samples:
             self.dataset.items = self.dataset.items[:cfg.data.max_samples]
         self.diameters = torch.tensor([infos[o]["diameter"] / 1000.0 for o in self.obj_ids])

@@ -18,6 +18,7 @@ them for the whole batch with one :class:`mrpe_dr.render.FeatureRenderer` call.
 
 from __future__ import annotations
 
+from collections import OrderedDict
 from pathlib import Path
 
 import cv2
@@ -67,12 +68,15 @@ class QueryCropDataset(torch.utils.data.Dataset):
         color_jitter: colour jitter strength (0 = off).
         seed: base seed of the augmentations.
         targets_only: keep only the instances listed in ``test_targets_bop19.json``.
+        cache_mb: keep up to this many MB of decoded RGB images in memory (per process), so an
+            image is decoded once per run, not once per instance and epoch (0: no cache).
     """
 
     def __init__(self, root, split: str, obj_ids=None, input_size: int = 128, feat_size: int = 64,
                  min_visib_fract: float = 0.1, crop_scale: float = 1.5, bbox_key: str = "bbox_visib",
                  train: bool = True, dzi_shift: float = 0.15, dzi_scale: float = 0.15,
-                 color_jitter: float = 1.0, seed: int = 0, targets_only: bool = False):
+                 color_jitter: float = 1.0, seed: int = 0, targets_only: bool = False,
+                 cache_mb: float = 0.0):
         self.root = Path(root)
         self.split = split
         infos = bop.load_models_info(bop.models_info_path(self.root))
@@ -105,6 +109,7 @@ class QueryCropDataset(torch.utils.data.Dataset):
         self.crop_scale, self.bbox_key = crop_scale, bbox_key
         self.train, self.dzi_shift, self.dzi_scale = train, dzi_shift, dzi_scale
         self.color_jitter, self.seed, self.epoch = color_jitter, seed, 0
+        self.cache_mb = float(cache_mb)
 
     def __len__(self) -> int:
         return len(self.items)
@@ -123,6 +128,24 @@ class QueryCropDataset(torch.utils.data.Dataset):
             x, y, w, h = x + 0.5 * w * (1 - s), y + 0.5 * h * (1 - s), w * s, h * s
         return crop_box_from_bbox(np.array([x, y, w, h]), self.crop_scale)
 
+    def _rgb(self, scene_id: int, im_id: int) -> np.ndarray:
+        """The decoded RGB image (H,W,3) uint8, from the cache of ``cache_mb`` decoded images
+        (least recently used out first; one cache per worker process) or from the file."""
+        key = (int(scene_id), int(im_id))
+        cache = self.__dict__.setdefault("_cache", OrderedDict())
+        if key in cache:
+            cache.move_to_end(key)
+            return cache[key]
+        img = bop.load_image(bop.rgb_path(self.root, self.split, *key))
+        budget = int(self.cache_mb * 2 ** 20)
+        if img.nbytes <= budget:
+            cache[key] = img
+            self._cache_bytes = getattr(self, "_cache_bytes", 0) + img.nbytes
+            while self._cache_bytes > budget:
+                _, old = cache.popitem(last=False)
+                self._cache_bytes -= old.nbytes
+        return img
+
     def __getitem__(self, idx) -> dict:
         """``idx``: an index, or ``(index, epoch)`` (what the training sampler passes, so workers
         need no shared epoch state)."""
@@ -131,8 +154,7 @@ class QueryCropDataset(torch.utils.data.Dataset):
             idx, epoch = int(idx[0]), int(idx[1])
         it = self.items[idx]
         rng = np.random.default_rng([self.seed, epoch, idx]) if self.train else None
-        img = bop.load_image(bop.rgb_path(self.root, self.split, it["scene_id"], it["im_id"]))
-        img = img.astype(np.float32) / 255.0
+        img = self._rgb(it["scene_id"], it["im_id"]).astype(np.float32) / 255.0
         mpath = bop.mask_visib_path(self.root, self.split, it["scene_id"], it["im_id"], it["gt_idx"])
         mvis = bop.load_mask(mpath).astype(np.float32)
         box = self.crop_box(it, rng)
