@@ -3,6 +3,7 @@
     python bench/learning_speed.py [--minutes 20] [--name NAME] [--dataset data/demo]
         [--refs runs/demo/refs] [--config configs/demo/train.yaml] [key=value ...]
     just learning-speed --name lr1e-3 optim.lr=1e-3
+    just learning-speed --table            # the markdown table of every run so far
 
 Trains the real :class:`mrpe_dr.train.Trainer` for ``--minutes`` of step wall time
 (``optim.time_budget_min``: the warm-up + cosine schedule runs over the time, not over steps, so
@@ -40,7 +41,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-__all__ = ["group_recall", "summarise", "main"]
+__all__ = ["group_recall", "summarise", "asymmetric_ids", "format_table", "main"]
 
 
 def cpu_name() -> str:
@@ -99,6 +100,25 @@ def _feature_summary(rep: dict, asym: list[int]) -> dict:
             "iou_modal": rep["all"]["iou_visib"], "instances": rep["all"]["n"]}
 
 
+def format_table(rows: list[dict]) -> str:
+    """Markdown table of learning-speed results (one ``learning_speed.json`` per row): the lever
+    (its overrides), steps, samples/s, G_q quality, ADD(-S) 0.1d per scene (refined; asymmetric
+    objects in brackets) and the medoid's on scene 1."""
+    pct = lambda v: "-" if v is None else f"{100 * v:.1f}"  # noqa: E731
+    head = ("| run | overrides | min | steps | samples/s | coord err % d (asym) | px < 0.1 d % | "
+            "IoU modal % | S1 ADD(-S) 0.1d (asym) | S1 medoid | S2 ADD(-S) 0.1d (asym) |")
+    lines = [head, "|" + "---|" * (head.count("|") - 1)]
+    for r in rows:
+        p1, p2 = r["poses"].get("scene1", {}), r["poses"].get("scene2", {})
+        lines.append(
+            f"| {r['name']} | `{' '.join(r['overrides']) or '-'}` | {r['minutes']:g} | {r['steps']} | "
+            f"{r['samples_per_s']:.1f} | {r['coord_err_pct_d']:.1f} ({r['coord_err_pct_d_asym']:.1f}) | "
+            f"{r['px_within_0.1d']:.1f} | {r['iou_modal']:.1f} | {pct(p1.get('refined'))} "
+            f"({pct(p1.get('refined_asym'))}) | {pct(p1.get('medoid'))} | {pct(p2.get('refined'))} "
+            f"({pct(p2.get('refined_asym'))}) |")
+    return "\n".join(lines) + "\n"
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
                                  formatter_class=argparse.RawDescriptionHelpFormatter,
@@ -112,8 +132,18 @@ def main(argv=None) -> int:
     ap.add_argument("--scenes", type=int, nargs="+", default=[1, 2], help="test scenes (default 1 2)")
     ap.add_argument("--feature-items", type=int, default=200,
                     help="test instances for the feature metrics (fixed sample; default 200)")
+    ap.add_argument("--table", metavar="DIR", nargs="?", const="runs/learning_speed",
+                    help="print the markdown table of the runs under DIR (default "
+                         "runs/learning_speed) instead of running one")
     ap.add_argument("overrides", nargs="*", help="TrainConfig key=value overrides (the lever)")
     a = ap.parse_args(argv)
+    if a.table:
+        files = sorted(Path(a.table).glob("*/learning_speed.json"), key=lambda p: p.stat().st_mtime)
+        if not files:
+            print(f"learning_speed: no */learning_speed.json under {a.table}", file=sys.stderr)
+            return 2
+        print(format_table([json.loads(f.read_text()) for f in files]), end="")
+        return 0
     if not Path(a.dataset, "models", "models_info.json").exists() or not Path(a.refs, "refs.json").exists():
         print(f"learning_speed: needs a dataset ({a.dataset}) and its references ({a.refs}): "
               f"`just demo` (or `just synth` + `just render-refs`) makes the default ones",
