@@ -1,7 +1,7 @@
 # Ablation: geometric feature (X, Y, Z, d), d = unit ray direction in the object frame  [ablation I (a)]
-# Everything else is the `just demo` training (configs/demo/train.yaml: same data, 700 steps),
+# Everything else is the `just demo` training (configs/demo/train.yaml: same data, 1600 steps),
 # whose run is the baseline. Run: just ablation feature_xyz_ray   (train + eval on both test scenes +
-# feature report; longer: just ablation feature_xyz_ray optim.steps=2400). Table: just ablation-table
+# feature report; longer: just ablation feature_xyz_ray optim.steps=4000). Table: just ablation-table
 out: runs/ablations/feature_xyz_ray
 data:
   dataset: data/demo
@@ -17,9 +17,11 @@ model:
     feature: xyz_ray
   n_iters_train: 2
   n_iters_test: 4
+  precision: auto           # bf16 autocast where the CPU has AMX / AVX-512 BF16 (~1.8x), else fp32
+  channels_last: true
 optim:
-  lr: 4.0e-4
-  steps: 700
+  lr: 1.0e-3                # learning-speed harness: better G_q than 4e-4 at equal time
+  steps: 1600
   batch_size: 16
   warmup_steps: 50
 aug:

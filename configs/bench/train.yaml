@@ -13,6 +13,8 @@ model:
     n_freqs: 5
   n_iters_train: 2
   n_iters_test: 4
+  precision: auto           # bf16 autocast where the CPU has AMX / AVX-512 BF16 (~1.8x), else fp32
+  channels_last: true
 optim:
   lr: 4.0e-4
   steps: 5000

@@ -13,9 +13,11 @@ model:
     n_freqs: 5
   n_iters_train: 2
   n_iters_test: 4
+  precision: auto           # bf16 autocast where the CPU has AMX / AVX-512 BF16 (~1.8x), else fp32
+  channels_last: true
 optim:
-  lr: 4.0e-4
-  steps: 700
+  lr: 1.0e-3                # learning-speed harness: better G_q than 4e-4 at equal time
+  steps: 1600
   batch_size: 16
   warmup_steps: 50
 aug:
