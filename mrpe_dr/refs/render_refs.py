@@ -337,7 +337,7 @@ def carve_object(chosen: list[dict], cfg: RefsConfig, model_info: dict | None = 
         box = crop_box_from_bbox(np.asarray(s["bbox_obj"], np.float64), cfg.crop_scale)
         masks.append(crop_image(bop.load_mask(s["mask_path"]), box, S, cv2.INTER_NEAREST))
         Ks.append(crop_intrinsics(np.asarray(s["K"], np.float64), box, S))
-        Rs.append(np.asarray(s["R"], np.float64))
+        Rs.append(_rotation(s))
         ts.append(np.asarray(s["t"], np.float64))
     masks, Ks, Rs, ts = np.stack(masks), np.stack(Ks), np.stack(Rs), np.stack(ts)
     for m, s in zip(masks, chosen):
@@ -359,6 +359,15 @@ def carve_object(chosen: list[dict], cfg: RefsConfig, model_info: dict | None = 
     return mesh, bounds
 
 
+def _rotation(sample: dict) -> np.ndarray:
+    """The sample's GT rotation as an exact rotation (the nearest one, by SVD): real BOP ground
+    truth is orthonormal only to ~1e-2, the renderer refuses more than 1e-3, and the references'
+    poses enter Algorithm 1 as rotations."""
+    from ..data.validate import nearest_rotation
+
+    return np.asarray(nearest_rotation(np.asarray(sample["R"], np.float64).reshape(3, 3)), np.float64)
+
+
 def _make_renderer(meshes: dict, cfg: RefsConfig):
     from ..render import FeatureRenderer
 
@@ -367,7 +376,7 @@ def _make_renderer(meshes: dict, cfg: RefsConfig):
 
 def _render(renderer, obj_id: int, chosen: list[dict], K: np.ndarray, S: int) -> dict:
     M = len(chosen)
-    R = torch.from_numpy(np.stack([np.asarray(s["R"], np.float64) for s in chosen])).float()
+    R = torch.from_numpy(np.stack([_rotation(s) for s in chosen])).float()
     t = torch.from_numpy(np.stack([np.asarray(s["t"], np.float64) for s in chosen])).float()
     Kt = torch.from_numpy(np.asarray(K, np.float64)).float()
     out = renderer.render(torch.full((M,), int(obj_id), dtype=torch.long), R, t, Kt, S, S)
@@ -566,7 +575,7 @@ def _build_references(cfg: RefsConfig, stack) -> dict:
         modal = crops["mask_visib"][:, None] & amodal
         center, scale = renderer.norm_params[obj_id]
         arrays = {
-            "R": np.stack([np.asarray(s["R"], np.float64) for s in chosen]).astype(np.float32),
+            "R": np.stack([_rotation(s) for s in chosen]).astype(np.float32),
             "t": np.stack([np.asarray(s["t"], np.float64) for s in chosen]).astype(np.float32),
             "K": crops["K"].astype(np.float32),
             "image": crops["image"],

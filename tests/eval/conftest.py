@@ -5,7 +5,7 @@ import mrpe_dr  # noqa: F401
 
 import pytest
 
-from eval_testlib import build_tiny_dataset, make_checkpoint
+from eval_testlib import build_tiny_dataset, build_tiny_refs, make_checkpoint
 
 
 @pytest.fixture(scope="session")
@@ -16,12 +16,7 @@ def tiny_ds(tmp_path_factory):
 
 @pytest.fixture(scope="session")
 def tiny_refs(tiny_ds, tmp_path_factory):
-    from mrpe_dr.refs.render_refs import RefsConfig, build_references
-
-    out = tmp_path_factory.mktemp("refs")
-    build_references(RefsConfig(dataset=tiny_ds["root"], split="train_pbr", out=str(out),
-                                num_refs=2, n_freqs=3, contact_sheet=False, progress=False))
-    return out
+    return build_tiny_refs(tiny_ds["root"], tmp_path_factory.mktemp("refs"))
 
 
 @pytest.fixture(scope="session")

@@ -165,3 +165,13 @@ def make_checkpoint(path, obj_ids, refs_dir, dataset, seed=0):
                            "feature": cfg.extractor.feature, "refs_dir": str(refs_dir),
                            "dataset": str(dataset), "config": {}, "step": 0})
     return path
+
+
+def build_tiny_refs(dataset_root, out):
+    """References (M = 2, N = 3) of the tiny dataset's train_pbr split in ``out``."""
+    from mrpe_dr.refs.render_refs import RefsConfig, build_references
+
+    build_references(RefsConfig(dataset=str(dataset_root), split="train_pbr", out=str(out),
+                                num_refs=2, n_freqs=3, contact_sheet=False, progress=False))
+    return out
+

@@ -11,7 +11,7 @@ import mrpe_dr  # noqa: F401
 import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "eval"))
-from eval_testlib import build_tiny_dataset, make_checkpoint  # noqa: E402
+from eval_testlib import build_tiny_dataset, build_tiny_refs, make_checkpoint  # noqa: E402
 
 
 @pytest.fixture(scope="session")
@@ -22,12 +22,7 @@ def tiny_ds(tmp_path_factory):
 
 @pytest.fixture(scope="session")
 def tiny_refs(tiny_ds, tmp_path_factory):
-    from mrpe_dr.refs.render_refs import RefsConfig, build_references
-
-    out = tmp_path_factory.mktemp("robust_refs")
-    build_references(RefsConfig(dataset=tiny_ds["root"], split="train_pbr", out=str(out),
-                                num_refs=2, n_freqs=3, contact_sheet=False, progress=False))
-    return out
+    return build_tiny_refs(tiny_ds["root"], tmp_path_factory.mktemp("robust_refs"))
 
 
 @pytest.fixture(scope="session")
