@@ -34,6 +34,7 @@ import argparse
 import json
 import os
 import platform
+import shutil
 import sys
 import time
 from pathlib import Path
@@ -187,7 +188,6 @@ def main(argv=None) -> int:
         ev_out = out / f"eval_s{s}"
         # a fresh evaluation each time: the checkpoint may have changed since a previous one
         if ev_out.exists():
-            import shutil
             shutil.rmtree(ev_out)
         if ev.main(eval_argv(a.dataset, ckpt, ev_out, s, "n_overlays=0", "progress=false")):
             print(f"learning_speed: evaluation of scene {s} failed", file=sys.stderr)
@@ -195,7 +195,6 @@ def main(argv=None) -> int:
         m = json.loads((ev_out / "metrics.json").read_text())
         med_out = out / f"eval_s{s}_medoid"
         if med_out.exists():
-            import shutil
             shutil.rmtree(med_out)
         mm = None
         if (ev_out / "stages" / "medoid.csv").exists():

@@ -354,14 +354,21 @@ def compute_model_info(pts_m, symmetries_discrete=None, symmetries_continuous=No
     if symmetries_continuous:
         out = []
         for i, s in enumerate(symmetries_continuous):
-            where = f"compute_model_info: symmetries_continuous[{i}]"
-            axis = _vec(_get(s, "axis", None, where), 3, None, where, "axis")
-            if np.linalg.norm(axis) == 0:
-                raise _fail(None, where, "axis", "a non-zero vector", axis.tolist())
-            off = _vec(s.get("offset", [0.0, 0.0, 0.0]), 3, None, where, "offset") * MM_PER_M
-            out.append({"axis": axis.tolist(), "offset": off.tolist()})
+            axis, off = _axis_offset(s, None, f"compute_model_info: symmetries_continuous[{i}]",
+                                     default_offset=[0.0, 0.0, 0.0])
+            out.append({"axis": axis.tolist(), "offset": (off * MM_PER_M).tolist()})
         info["symmetries_continuous"] = out
     return info
+
+
+def _axis_offset(s, path, where: str, default_offset=None):
+    """``(axis (3,), offset (3,))`` of one continuous symmetry ``{axis, offset}``: the axis must be
+    a non-zero 3-vector; the offset is required unless ``default_offset`` is given."""
+    axis = _vec(_get(s, "axis", path, where), 3, path, where, "axis")
+    if np.linalg.norm(axis) == 0:
+        raise _fail(path, where, "axis", "a non-zero vector", axis.tolist())
+    raw = s.get("offset", default_offset) if default_offset is not None else _get(s, "offset", path, where)
+    return axis, _vec(raw, 3, path, where, "offset")
 
 
 _INFO_FIELDS = ("diameter", "min_x", "min_y", "min_z", "size_x", "size_y", "size_z")
@@ -389,11 +396,7 @@ def _validate_model_info(info, path, where) -> dict:
             raise _fail(path, where, "symmetries_continuous", "a list of {axis, offset}", syms)
         cont = []
         for i, s in enumerate(syms):
-            w = f"{where}: symmetries_continuous[{i}]"
-            axis = _vec(_get(s, "axis", path, w), 3, path, w, "axis")
-            if np.linalg.norm(axis) == 0:
-                raise _fail(path, w, "axis", "a non-zero vector", axis.tolist())
-            off = _vec(_get(s, "offset", path, w), 3, path, w, "offset")
+            axis, off = _axis_offset(s, path, f"{where}: symmetries_continuous[{i}]")
             cont.append({"axis": axis.tolist(), "offset": off.tolist()})
         out["symmetries_continuous"] = cont
     return out
