@@ -1,4 +1,6 @@
-# bench-one training: the CPU default network on one object (the drill), 5000 steps of batch 16.
+# bench-one training: the CPU default network and recipe (lr 1e-3, bf16 where the CPU has it) on one
+# object (the drill), batch 16, for 80 minutes of training time (the schedule runs over the time;
+# `steps` is only an upper bound), inside the issue's 2-hour budget.
 out: runs/bench_one/train
 data:
   dataset: data/bench_one
@@ -16,10 +18,11 @@ model:
   precision: auto           # bf16 autocast where the CPU has AMX / AVX-512 BF16 (~1.8x), else fp32
   channels_last: true
 optim:
-  lr: 4.0e-4
-  steps: 5000
+  lr: 1.0e-3
+  steps: 20000
   batch_size: 16
-  warmup_steps: 100
+  warmup_steps: 50
+  time_budget_min: 80
 seed: 0
 log_every: 10
 ckpt_every: 100
