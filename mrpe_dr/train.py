@@ -81,6 +81,14 @@ class DataConfig:
     time). A 640x480 image is 0.9 MB: the demo's 500 images fit in 460 MB."""
     max_samples: int = field(default=0, metadata={"min": 0})
     """Use only the first N training instances (0: all); for overfitting checks."""
+    online: bool = False
+    """Render every training crop on the fly in a fresh scene drawn from the dataset's
+    synth_config.yaml (mrpe_dr.synth.online; needs a `just synth` dataset); False: crops of the
+    offline split."""
+    online_spp: int = field(default=0, metadata={"min": 0})
+    """Online rendering: samples per pixel of a crop (0: the dataset's render.spp)."""
+    online_threads: int = field(default=0, metadata={"min": 0})
+    """Online rendering: Dr.Jit threads in the process that renders (0: Dr.Jit's default)."""
 
 
 @dataclass
@@ -319,14 +327,25 @@ class Trainer:
         infos = bop.load_models_info(bop.models_info_path(root))
         # sorted: the AdaIN rows, obj_index and the ReferenceBank rows all follow this order
         self.obj_ids = sorted(int(o) for o in cfg.data.obj_ids) if cfg.data.obj_ids else sorted(infos)
-        self.dataset = QueryCropDataset(
-            root, cfg.data.split, self.obj_ids, input_size=cfg.model.extractor.input_size,
-            min_visib_fract=cfg.data.min_visib_fract, bbox_key=cfg.data.bbox_key, train=True,
-            dzi_shift=cfg.aug.dzi_shift if cfg.aug.dzi else 0.0,
-            dzi_scale=cfg.aug.dzi_scale if cfg.aug.dzi else 0.0,
-            color_jitter=cfg.aug.color_strength if cfg.aug.color else 0.0, seed=cfg.seed,
-            cache_mb=cfg.data.image_cache_mb)
-        if cfg.data.max_samples:
+        aug = dict(dzi_shift=cfg.aug.dzi_shift if cfg.aug.dzi else 0.0,
+                   dzi_scale=cfg.aug.dzi_scale if cfg.aug.dzi else 0.0,
+                   color_jitter=cfg.aug.color_strength if cfg.aug.color else 0.0, seed=cfg.seed)
+        if cfg.data.online:
+            if cfg.data.bbox_key != "bbox_visib":
+                raise ConfigError("key 'data.bbox_key': online rendering crops around bbox_visib only")
+            from .synth.online import OnlineCropDataset
+
+            self.dataset = OnlineCropDataset(
+                root, self.obj_ids, input_size=cfg.model.extractor.input_size,
+                min_visib_fract=cfg.data.min_visib_fract, train=True,
+                length=cfg.optim.batch_size * cfg.optim.steps, spp=cfg.data.online_spp or None,
+                threads=cfg.data.online_threads, **aug)
+        else:
+            self.dataset = QueryCropDataset(
+                root, cfg.data.split, self.obj_ids, input_size=cfg.model.extractor.input_size,
+                min_visib_fract=cfg.data.min_visib_fract, bbox_key=cfg.data.bbox_key, train=True,
+                cache_mb=cfg.data.image_cache_mb, **aug)
+        if cfg.data.max_samples and not cfg.data.online:
             self.dataset.items = self.dataset.items[:cfg.data.max_samples]
         self.diameters = torch.tensor([infos[o]["diameter"] / 1000.0 for o in self.obj_ids])
         self.sym_R, self.sym_t = symmetry_tensors(infos, self.obj_ids, cfg.sym_step)
@@ -626,6 +645,7 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     from .checkpoint import CheckpointError
     from .refs.render_refs import RefsError
+    from .synth.config import SynthError
 
     trainer = None
 
@@ -636,7 +656,7 @@ def main(argv=None) -> int:
         return trainer.run()
 
     rc, last = cli_call(go, (ConfigError, bop.BopError, RefsError, CheckpointError,
-                             runs.RunError), "train")
+                             runs.RunError, SynthError), "train")
     if rc:
         return rc
     cfg = trainer.cfg
