@@ -41,9 +41,8 @@ def _object_meshes() -> dict[int, trimesh.Trimesh]:
     return out
 
 
-@pytest.fixture(scope="module")
-def models_dir(tmp_path_factory) -> Path:
-    d = tmp_path_factory.mktemp("models")
+def write_models(d: Path) -> Path:
+    """The four objects of :func:`_object_meshes` as a BOP models folder ``d``."""
     infos = {}
     for oid, m in _object_meshes().items():
         bop.write_ply(d / f"obj_{oid:06d}.ply", m.vertices, m.faces,
@@ -51,6 +50,11 @@ def models_dir(tmp_path_factory) -> Path:
         infos[oid] = bop.compute_model_info(m.vertices)
     bop.save_models_info(d / "models_info.json", infos)
     return d
+
+
+@pytest.fixture(scope="module")
+def models_dir(tmp_path_factory) -> Path:
+    return write_models(tmp_path_factory.mktemp("models"))
 
 
 def _overrides(models_dir: Path, out: Path) -> list[str]:

@@ -23,7 +23,7 @@ from mrpe_dr.synth import generate as G
 from mrpe_dr.synth.online import CropRenderer, OnlineCropDataset, load_dataset_synth_config
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from test_generate import TINY, _object_meshes  # noqa: E402
+from test_generate import TINY, write_models  # noqa: E402
 
 W, H = 320, 240
 
@@ -31,13 +31,7 @@ W, H = 320, 240
 @pytest.fixture(scope="module")
 def online_ds(tmp_path_factory):
     """A 4-image synthetic dataset (4 mesh objects, 320x240) with its synth_config.yaml."""
-    md = tmp_path_factory.mktemp("online_models")
-    infos = {}
-    for oid, m in _object_meshes().items():
-        bop.write_ply(md / f"obj_{oid:06d}.ply", m.vertices, m.faces,
-                      colors=np.asarray(m.visual.vertex_colors)[:, :3])
-        infos[oid] = bop.compute_model_info(m.vertices)
-    bop.save_models_info(md / "models_info.json", infos)
+    md = write_models(tmp_path_factory.mktemp("online_models"))
     out = tmp_path_factory.mktemp("online") / "ds"
     cfg = load_config(G.SynthConfig, TINY, [
         f"out_dir={out}", f"objects=models_dir:{md}", f"camera.width={W}", f"camera.height={H}",
