@@ -14,6 +14,10 @@ train_pbr:
   images_per_scene: 1000
   targets: [1, 1]
   distractors: [3, 8]
+  # with one target the camera frames that one object: at the default [0.45, 1.0] the training
+  # views (camera z 392-609 mm, p5-p95) were closer than the LM-like test scene's (621-1053 mm)
+  # and the 2026-12-17 run (e7e5bd1) extrapolated depth; [0.5, 1.8] covers ~320-1150 mm
+  distance_scale: [0.5, 1.8]
 test:
   lm_images: 100
   lmo_images: 50
