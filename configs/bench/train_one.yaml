@@ -1,6 +1,7 @@
 # bench-one training: the CPU default network and recipe (lr 1e-3, bf16 where the CPU has it) on one
-# object (the drill), batch 16, for 80 minutes of training time (the schedule runs over the time;
-# `steps` is only an upper bound), inside the issue's 2-hour budget.
+# object (the drill), batch 16, for 120 minutes of training time, the issue's 2-hour budget (the
+# schedule runs over the time; `steps` is only an upper bound). The first run (e7e5bd1) had 80
+# minutes and was still improving at the end.
 out: runs/bench_one/train
 data:
   dataset: data/bench_one
@@ -22,7 +23,7 @@ optim:
   steps: 20000
   batch_size: 16
   warmup_steps: 50
-  time_budget_min: 80
+  time_budget_min: 120
 seed: 0
 log_every: 10
 ckpt_every: 100
