@@ -333,6 +333,9 @@ class Trainer:
         if cfg.data.online:
             if cfg.data.bbox_key != "bbox_visib":
                 raise ConfigError("key 'data.bbox_key': online rendering crops around bbox_visib only")
+            if cfg.data.max_samples:
+                raise ConfigError("key 'data.max_samples': online rendering has no fixed training "
+                                  "instances to keep (set data.online=false or max_samples=0)")
             from .synth.online import OnlineCropDataset
 
             self.dataset = OnlineCropDataset(
@@ -345,7 +348,7 @@ class Trainer:
                 root, cfg.data.split, self.obj_ids, input_size=cfg.model.extractor.input_size,
                 min_visib_fract=cfg.data.min_visib_fract, bbox_key=cfg.data.bbox_key, train=True,
                 cache_mb=cfg.data.image_cache_mb, **aug)
-        if cfg.data.max_samples and not cfg.data.online:
+        if cfg.data.max_samples:
             self.dataset.items = self.dataset.items[:cfg.data.max_samples]
         self.diameters = torch.tensor([infos[o]["diameter"] / 1000.0 for o in self.obj_ids])
         self.sym_R, self.sym_t = symmetry_tensors(infos, self.obj_ids, cfg.sym_step)

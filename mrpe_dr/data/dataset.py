@@ -29,7 +29,7 @@ from ..geometry.camera import crop_box_from_bbox, crop_image, crop_intrinsics
 from . import bop
 from .validate import nearest_rotation
 
-__all__ = ["QueryCropDataset", "color_jitter", "collate"]
+__all__ = ["QueryCropDataset", "color_jitter", "collate", "zoom_in_box"]
 
 
 def color_jitter(img: np.ndarray, rng: np.random.Generator, strength: float = 1.0) -> np.ndarray:
@@ -49,6 +49,20 @@ def color_jitter(img: np.ndarray, rng: np.random.Generator, strength: float = 1.
     out = grey + (out - grey) * rng.uniform(1 - 0.4 * s, 1 + 0.4 * s)       # saturation
     out = np.clip(out, 0.0, 1.0) ** rng.uniform(1 - 0.2 * s, 1 + 0.2 * s)   # gamma
     return np.clip(out, 0.0, 1.0).astype(np.float32)
+
+
+def zoom_in_box(bbox_xywh, crop_scale: float, rng: np.random.Generator | None = None,
+                shift: float = 0.0, scale: float = 0.0) -> np.ndarray:
+    """Square zoom-in crop (x0, y0, side, side) of a box (x, y, w, h); with ``rng`` the dynamic
+    zoom-in: the centre moves by ``U(-shift, shift) * (w, h)`` and the size scales by
+    ``1 + U(-scale, scale)`` (three draws, in that order, whatever the ranges)."""
+    x, y, w, h = (float(v) for v in bbox_xywh)
+    if rng is not None:
+        x += rng.uniform(-shift, shift) * w
+        y += rng.uniform(-shift, shift) * h
+        s = 1.0 + rng.uniform(-scale, scale)
+        x, y, w, h = x + 0.5 * w * (1 - s), y + 0.5 * h * (1 - s), w * s, h * s
+    return crop_box_from_bbox(np.array([x, y, w, h]), crop_scale)
 
 
 class QueryCropDataset(torch.utils.data.Dataset):
@@ -120,13 +134,7 @@ class QueryCropDataset(torch.utils.data.Dataset):
 
     def crop_box(self, it: dict, rng: np.random.Generator | None) -> np.ndarray:
         """Square crop (x0, y0, side, side) for an instance, with dynamic zoom-in if ``rng``."""
-        x, y, w, h = (float(v) for v in it[self.bbox_key])
-        if rng is not None:
-            x += rng.uniform(-self.dzi_shift, self.dzi_shift) * w
-            y += rng.uniform(-self.dzi_shift, self.dzi_shift) * h
-            s = 1.0 + rng.uniform(-self.dzi_scale, self.dzi_scale)
-            x, y, w, h = x + 0.5 * w * (1 - s), y + 0.5 * h * (1 - s), w * s, h * s
-        return crop_box_from_bbox(np.array([x, y, w, h]), self.crop_scale)
+        return zoom_in_box(it[self.bbox_key], self.crop_scale, rng, self.dzi_shift, self.dzi_scale)
 
     def _rgb(self, scene_id: int, im_id: int) -> np.ndarray:
         """The decoded RGB image (H,W,3) uint8, from the cache of ``cache_mb`` decoded images

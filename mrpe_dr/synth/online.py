@@ -47,7 +47,6 @@ against ``models_info.json``.
 
 from __future__ import annotations
 
-import math
 from pathlib import Path
 
 import cv2
@@ -84,9 +83,10 @@ def load_dataset_synth_config(root) -> SynthConfig:
 
 
 def check_objects_match(objects: dict[int, SynthObject], root, obj_ids) -> None:
-    """Refuse objects that are not the dataset's: every ``obj_id`` must exist in both, with the
-    same diameter (models_info.json, mm) to 0.5 % (the GT features are rendered from the
-    dataset's models, the images from these meshes)."""
+    """Refuse objects that are not the dataset's: every ``obj_id`` must be made by the config, and
+    the dataset's diameter (models_info.json, mm) must lie between the mesh's largest bounding-box
+    side and its box diagonal (0.5 % slack), which a mesh of another size or shape fails (the GT
+    features are rendered from the dataset's models, the images from these meshes)."""
     from mrpe_dr.data import bop
 
     infos = bop.load_models_info(bop.models_info_path(root))
@@ -102,16 +102,6 @@ def check_objects_match(objects: dict[int, SynthObject], root, obj_ids) -> None:
             raise SynthError(f"{bop.models_info_path(root)}: obj_id {o} has diameter {d_ds * 1000:.1f} mm "
                              f"but the mesh drawn from synth_config.yaml spans {ext * 1000} mm: "
                              f"the dataset's models are not the synthesizer's objects")
-
-
-def _pixel_rays(mi, K: np.ndarray, n: int):
-    """Unit camera-frame rays through the pixel centres of an n x n image with intrinsics K."""
-    u, v = np.meshgrid(np.arange(n) + 0.5, np.arange(n) + 0.5)
-    d = np.stack([u, v, np.ones_like(u)], -1).reshape(-1, 3) @ np.linalg.inv(K).T
-    d /= np.linalg.norm(d, axis=1, keepdims=True)
-    d = d.astype(np.float32)
-    return mi.Ray3f(mi.Point3f(0.0, 0.0, 0.0),
-                    mi.Vector3f(d[:, 0].copy(), d[:, 1].copy(), d[:, 2].copy()))
 
 
 def _inside_image(K_crop: np.ndarray, n: int, K: np.ndarray, W: int, H: int) -> np.ndarray:
@@ -174,13 +164,8 @@ class CropRenderer:
 
     def _visible(self, K: np.ndarray, n: int, oid: int) -> np.ndarray:
         """(n, n) bool: pixel-centre rays through K whose closest surface is object ``oid``."""
-        pi = self.mits.scene.ray_intersect_preliminary(_pixel_rays(self.mi, K, n))
-        dr, mi = self.dr, self.mi
-        inst = dr.reinterpret_array(mi.UInt32, pi.instance)
-        ids = np.array(dr.select(inst != 0, inst, dr.reinterpret_array(mi.UInt32, pi.shape)),
-                       dtype=np.int64).reshape(n, n)
-        t = np.array(pi.t, dtype=np.float64).reshape(n, n)
-        return (ids == self.mits.shape_of[self.mits.obj_keys[oid]]) & np.isfinite(t) & (t < 1e4)
+        _, ids = self.mits.cast(self.mits.pixel_rays(K, n, n)[0])
+        return ids.reshape(n, n) == self.mits.shape_of[self.mits.obj_keys[oid]]
 
     def _render(self, K_film: np.ndarray, spp: int, seed: int) -> np.ndarray:
         self._point_sensor(K_film)
@@ -231,7 +216,8 @@ class CropRenderer:
         mask_feat (F,F) float32 (modal masks), box (4,) the crop in the full image, K (3,3) of
         the full image, R (3,3), t (3,) metres, obj_id, visib_fract, tries, layout (the
         :class:`Layout`))."""
-        from mrpe_dr.geometry.camera import crop_box_from_bbox, crop_intrinsics
+        from mrpe_dr.data.dataset import zoom_in_box
+        from mrpe_dr.geometry.camera import crop_intrinsics
 
         for tries in range(1, max_tries + 1):
             L: Layout = self.sampler.sample(rng, "pbr", 0)
@@ -253,27 +239,20 @@ class CropRenderer:
                              f"in {max_tries} layouts (objects {self.obj_ids})")
         i, R, t, frac, (x, y, w, h) = found
         oid = int(L.targets[i].key)
-        if dzi_shift > 0 or dzi_scale > 0:  # QueryCropDataset.crop_box, the same draws in order
-            x += rng.uniform(-dzi_shift, dzi_shift) * w
-            y += rng.uniform(-dzi_shift, dzi_shift) * h
-            s = 1.0 + rng.uniform(-dzi_scale, dzi_scale)
-            x, y, w, h = x + 0.5 * w * (1 - s), y + 0.5 * h * (1 - s), w * s, h * s
-        box = crop_box_from_bbox(np.array([x, y, w, h]), crop_scale)
+        box = zoom_in_box((x, y, w, h), crop_scale, rng, dzi_shift, dzi_scale)
         self.sampler.environment(rng, L)
         self.mits.set_appearance(L)
         # exposure from a thumbnail of the full image (the synthesizer's auto exposure)
         tw, th = self.thumb_wh
         thumb = self._render(self.K_thumb, THUMB_SPP, int(rng.integers(0, 2 ** 32)))[:th, :tw]
-        lum = thumb @ np.array([0.2126, 0.7152, 0.0722], np.float32)
-        p95 = float(np.percentile(lum, 95)) if lum.size else 1.0
-        gain = float(np.clip(L.exposure / max(p95, 1e-6), 0.125, 8.0))
+        gain = MitsubaScene.exposure_gain(thumb, L.exposure)
         # the crop
         S = self.S
         K_c = crop_intrinsics(self.K, box, S)
         side = float(box[2])
         spp = self.spp if side >= S else max(1, int(round(self.spp * (side / S) ** 2)))
         lin = self._render(K_c, spp, int(rng.integers(0, 2 ** 32)))
-        img = MitsubaScene._SRGB_LUT[np.clip(lin * np.float32(gain * 4096.0), 0, 4095).astype(np.int32)]
+        img = MitsubaScene.encode(lin, gain)
         if side < S:
             s_px = max(2, int(round(side)))
             img = cv2.resize(cv2.resize(img, (s_px, s_px), interpolation=cv2.INTER_AREA), (S, S),

@@ -55,7 +55,7 @@ class MitsubaScene:
         import drjit as dr
         import mitsuba as mi
 
-        from mrpe_dr.geometry.mitsuba_camera import camera_rays, opencv_to_pinhole_sensor
+        from mrpe_dr.geometry.mitsuba_camera import opencv_to_pinhole_sensor
 
         self.dr, self.mi = dr, mi
         self.K, self.W, self.H = np.asarray(K, np.float64), int(width), int(height)
@@ -110,11 +110,19 @@ class MitsubaScene:
         self.shape_of = {name: rid(by_id[f"inst_{name}"] if name in self._inst else m)
                          for name, m in self._meshes.items()}
         # pixel-centre rays of the camera (camera frame = scene frame)
-        o, dirs, zper = camera_rays(self.K, np.eye(3), np.zeros(3), self.H, self.W, normalize=True)
+        self._rays, self._zper = self.pixel_rays(self.K, self.H, self.W)
+
+    def pixel_rays(self, K: np.ndarray, height: int, width: int):
+        """``(mi.Ray3f of the H*W pixel centres (row-major, unit directions from the camera
+        centre), z_per_unit (H, W))`` of a pinhole camera ``K`` at the origin of the scene frame."""
+        from mrpe_dr.geometry.mitsuba_camera import camera_rays
+
+        mi = self.mi
+        _, dirs, zper = camera_rays(K, np.eye(3), np.zeros(3), height, width, normalize=True)
         dn = dirs.reshape(-1, 3).numpy().astype(np.float32)
-        self._rays = mi.Ray3f(mi.Point3f(0.0, 0.0, 0.0),
-                              mi.Vector3f(dn[:, 0].copy(), dn[:, 1].copy(), dn[:, 2].copy()))
-        self._zper = zper.reshape(self.H, self.W).numpy()
+        rays = mi.Ray3f(mi.Point3f(0.0, 0.0, 0.0),
+                        mi.Vector3f(dn[:, 0].copy(), dn[:, 1].copy(), dn[:, 2].copy()))
+        return rays, zper.reshape(height, width).numpy()
 
     def _instanced(self, d: dict, name: str, mesh, smooth, colors, uv, tex) -> None:
         d[f"grp_{name}"] = {"type": "shapegroup",
@@ -264,28 +272,45 @@ class MitsubaScene:
     _SRGB_LUT = np.round(_linear_to_srgb((np.arange(4096) + 0.5) / 4096.0) * 255.0).astype(np.uint8)
 
     @staticmethod
-    def expose(linear: np.ndarray, target: float) -> np.ndarray:
-        """Auto exposure (95th luminance percentile -> ``target``, gain in [1/8, 8]) and sRGB
-        encoding (a 12-bit lookup table) -> uint8 (H, W, 3)."""
-        lum = linear[::2, ::2] @ np.array([0.2126, 0.7152, 0.0722], np.float32)
-        flat = lum.ravel()
+    def exposure_gain(linear: np.ndarray, target: float) -> float:
+        """Auto-exposure gain of a linear image (.., 3): its 95th luminance percentile ->
+        ``target``, clamped to [1/8, 8]."""
+        flat = (linear @ np.array([0.2126, 0.7152, 0.0722], np.float32)).ravel()
         k = int(0.95 * (flat.size - 1))
         p95 = float(np.partition(flat, k)[k]) if flat.size else 1.0
-        gain = float(np.clip(target / max(p95, 1e-6), 0.125, 8.0))
+        return float(np.clip(target / max(p95, 1e-6), 0.125, 8.0))
+
+    @staticmethod
+    def encode(linear: np.ndarray, gain: float) -> np.ndarray:
+        """``gain * linear`` in sRGB (a 12-bit lookup table) -> uint8, same shape."""
         idx = np.clip(linear * np.float32(gain * 4096.0), 0, 4095).astype(np.int32)
         return MitsubaScene._SRGB_LUT[idx]
+
+    @staticmethod
+    def expose(linear: np.ndarray, target: float) -> np.ndarray:
+        """Auto exposure (:meth:`exposure_gain` of every second pixel) and sRGB encoding
+        (:meth:`encode`) -> uint8 (H, W, 3)."""
+        return MitsubaScene.encode(linear, MitsubaScene.exposure_gain(linear[::2, ::2], target))
 
     def raycast(self) -> tuple[np.ndarray, np.ndarray]:
         """Pixel-centre ray cast of the current geometry: (depth (H, W) float64 camera z in metres
         of the closest surface, 0 where the ray meets nothing; hit (H, W) int64 Dr.Jit registry
         id of the hit instance / floor (values of :attr:`shape_of`), -1 for none)."""
+        t, idx = self.cast(self._rays)
+        t, idx = t.reshape(self.H, self.W), idx.reshape(self.H, self.W)
+        return np.where(idx >= 0, t * self._zper, 0.0), idx
+
+    def cast(self, rays) -> tuple[np.ndarray, np.ndarray]:
+        """Closest hits of ``rays`` (``mi.Ray3f``, N lanes) in the current geometry: (ray
+        parameter (N,) float64, Dr.Jit registry id (N,) int64 of the hit instance / floor (values
+        of :attr:`shape_of`), -1 and an undefined parameter for none)."""
         dr, mi = self.dr, self.mi
-        pi = self.scene.ray_intersect_preliminary(self._rays)
+        pi = self.scene.ray_intersect_preliminary(rays)
         # instanced meshes are identified by their instance, the floor by its shape
         inst = dr.reinterpret_array(mi.UInt32, pi.instance)
         ids = dr.select(inst != 0, inst, dr.reinterpret_array(mi.UInt32, pi.shape))
-        t = np.array(pi.t, dtype=np.float64).reshape(self.H, self.W)
-        idx = np.array(ids, dtype=np.int64).reshape(self.H, self.W)
+        t = np.array(pi.t, dtype=np.float64)
+        idx = np.array(ids, dtype=np.int64)
         valid = np.isfinite(t) & (t < 1e4) & (idx > 0)
-        return np.where(valid, t * self._zper, 0.0), np.where(valid, idx, -1)
+        return t, np.where(valid, idx, -1)
 
