@@ -50,6 +50,11 @@ def load_checkpoint(path, map_location="cpu") -> dict:
         if k not in ck:
             raise CheckpointError(f"checkpoint {path}: missing field '{k}' (not an mrpe_dr checkpoint?)")
     ck["_path"] = str(path)
+    head = ck["model_config"].get("head") if isinstance(ck["model_config"], dict) else None
+    if isinstance(head, dict) and "fc_activation" not in head:
+        # written before the option existed: those heads were built with ReLU (the default is
+        # now LeakyReLU, see mrpe_dr.model.heads)
+        head["fc_activation"] = "relu"
     return ck
 
 

@@ -9,7 +9,17 @@ A head sees the concatenation of the query feature and a reference feature at 64
   image): ``single_reference_channels(C_g) = 3 C_g + 7``.
 
 Architecture: three 3x3 stride-2 convs (64 -> 32 -> 16 -> 8 px), each GroupNorm + ReLU; flatten;
-two FC + ReLU; two FC branches, ``v_rot`` (6) and ``v_xyz`` (3). The branches' last layers are
+two FC, each followed by ``fc_activation`` (LeakyReLU(0.1) by default, ReLU as before); two FC
+branches, ``v_rot`` (6) and ``v_xyz`` (3).
+
+Why not ReLU in the FC layers (the paper does not name the activation): the first FC has a fan-in
+of 128 x 8 x 8 = 8192 non-negative inputs, so one AdamW step (every weight moves by ~lr in the
+sign of its gradient) shifts a unit's pre-activation by up to lr x sum(x), the same way for every
+sample; at lr 1e-3 a few such steps push a unit below zero for all inputs and a ReLU unit then never
+gets a gradient again. Measured (bench-one, CPU recipe): all 256 first-FC units of the
+single-reference head dead by step 500, so refinement returned a constant update for every input;
+the multi-reference head kept 28 of 256. A leaky unit keeps a gradient (and Adam's normalised step
+does not care that it is 10x smaller), so it can come back. The branches' last layers are
 zero-initialised and ``v_rot = IDENTITY_6D + branch``, so at initialisation every head predicts
 exactly the identity rotation and ``v_xyz = 0`` ("no update"): the MRPE candidates then equal the
 references transferred by Algorithm 1 and refinement leaves the pose unchanged. (Zero output
@@ -19,7 +29,7 @@ training moves off the zero point at once, as with zero-initialised residual bra
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import torch
 import torch.nn as nn
@@ -28,7 +38,12 @@ from ..geometry import IDENTITY_6D
 from .extractor import FEATURE_SIZE
 from .precision import compute_scope
 
-__all__ = ["PoseHeadConfig", "PoseHead", "multi_reference_channels", "single_reference_channels",
+FC_ACTIVATIONS = ("leaky_relu", "relu")
+"""Choices of :attr:`PoseHeadConfig.fc_activation`."""
+LEAKY_SLOPE = 0.1
+"""Negative slope of the 'leaky_relu' FC activation."""
+
+__all__ = ["FC_ACTIVATIONS", "PoseHeadConfig", "PoseHead", "multi_reference_channels", "single_reference_channels",
            "query_feature", "reference_feature", "render_feature"]
 
 
@@ -42,6 +57,9 @@ class PoseHeadConfig:
     """Widths of the two shared FC layers."""
     groups: int = 8
     """GroupNorm groups after each conv (must divide every conv width)."""
+    fc_activation: str = field(default="leaky_relu", metadata={"choices": FC_ACTIVATIONS})
+    """Activation after each of the two FC layers: 'leaky_relu' (slope 0.1; units cannot die)
+    or 'relu' (what every checkpoint before this option used)."""
 
     def __post_init__(self) -> None:
         self.conv_widths = tuple(int(x) for x in self.conv_widths)
@@ -52,6 +70,9 @@ class PoseHeadConfig:
             raise ValueError("key 'conv_widths': need 3 positive values")
         if len(self.fc_dims) != 2 or min(self.fc_dims) < 1:
             raise ValueError("key 'fc_dims': need 2 positive values")
+        if self.fc_activation not in FC_ACTIVATIONS:
+            raise ValueError(f"key 'fc_activation': expected one of {list(FC_ACTIVATIONS)}, "
+                             f"got {self.fc_activation!r}")
         if self.groups < 1 or any(c % self.groups for c in self.conv_widths):
             raise ValueError(f"key 'groups': {self.groups} must divide every conv width {self.conv_widths}")
 
@@ -110,8 +131,14 @@ class PoseHead(nn.Module):
         for _ in cfg.conv_widths:
             side = (side + 1) // 2
         f1, f2 = cfg.fc_dims
-        self.fc = nn.Sequential(nn.Flatten(), nn.Linear(c * side * side, f1), nn.ReLU(inplace=True),
-                                nn.Linear(f1, f2), nn.ReLU(inplace=True))
+
+        def act() -> nn.Module:
+            if cfg.fc_activation == "relu":
+                return nn.ReLU(inplace=True)
+            return nn.LeakyReLU(LEAKY_SLOPE, inplace=True)
+
+        self.fc = nn.Sequential(nn.Flatten(), nn.Linear(c * side * side, f1), act(),
+                                nn.Linear(f1, f2), act())
         self.rot = nn.Linear(f2, 6)
         self.xyz = nn.Linear(f2, 3)
         for lin in (self.rot, self.xyz):

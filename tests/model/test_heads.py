@@ -79,3 +79,60 @@ def test_forward_pairs_equals_the_concatenation():
     assert torch.allclose(ga, gb, atol=1e-9)
     with pytest.raises(ValueError, match="pairs"):
         head(q, r[:, :, :5])
+
+
+def _dead_fc1_units(fc_activation: str, steps: int = 40) -> int:
+    """Units of the first FC layer that get no gradient on fresh inputs after ``steps`` AdamW
+    steps at lr 1e-3 (the CPU recipe's) on non-negative inputs (what the convs hand the FC)."""
+    torch.manual_seed(0)
+    head = PoseHead(8, PoseHeadConfig(conv_widths=(16, 32, 32), fc_dims=(64, 32), groups=4,
+                                      fc_activation=fc_activation))
+    opt = torch.optim.AdamW(head.parameters(), lr=1e-3, weight_decay=1e-4)
+    g = torch.Generator().manual_seed(1)
+    w = torch.randn(9, 8, generator=g)
+    for _ in range(steps):
+        x = torch.rand(16, 8, 64, 64, generator=g)
+        y = torch.tanh(x.mean((2, 3)) @ w.T) * 0.2  # a target that depends on the input
+        v_rot, v_xyz = head(x)
+        loss = (torch.cat((v_rot - head.identity_6d, v_xyz), 1) - y).abs().mean()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    x = torch.rand(64, 8, 64, 64, generator=g)
+    v_rot, v_xyz = head(x)
+    grad = torch.autograd.grad(v_rot.square().sum() + v_xyz.square().sum(), head.fc[1].weight)[0]
+    return int((grad.abs().sum(dim=1) == 0).sum())
+
+
+def test_leaky_fc_units_keep_their_gradient_where_relu_units_die():
+    """The reason for ``fc_activation='leaky_relu'``: with ReLU, AdamW at lr 1e-3 on the first
+    FC's large non-negative fan-in pushes units below zero for every input within a few dozen
+    steps (no gradient ever again; on bench-one all 256 units of the refinement head by step 500);
+    leaky units all keep a gradient."""
+    assert _dead_fc1_units("relu") > 0
+    assert _dead_fc1_units("leaky_relu") == 0
+
+
+def test_fc_activation_choice_and_old_checkpoints_build_relu(tmp_path):
+    from mrpe_dr.checkpoint import build_model, load_checkpoint, save_checkpoint
+    from mrpe_dr.config import ConfigError, from_dict, to_dict
+    from mrpe_dr.model import MRPE, ExtractorConfig, MRPEConfig
+
+    assert isinstance(PoseHead(10, PoseHeadConfig()).fc[2], torch.nn.LeakyReLU)
+    assert type(PoseHead(10, PoseHeadConfig(fc_activation="relu")).fc[2]) is torch.nn.ReLU
+    with pytest.raises(ValueError, match="fc_activation"):
+        PoseHead(10, PoseHeadConfig(fc_activation="gelu"))
+    with pytest.raises(ConfigError, match="fc_activation"):
+        from_dict(MRPEConfig, {"head": {"fc_activation": "tanh"}})
+    # a checkpoint written before the option: its model_config has no fc_activation -> ReLU
+    cfg = MRPEConfig(extractor=ExtractorConfig(n_freqs=2, widths=(8, 8, 8, 8),
+                                               decoder_widths=(8,) * 6, embed_dim=4, n_objects=1),
+                     head=PoseHeadConfig(conv_widths=(8, 8, 8), fc_dims=(8, 8), groups=4,
+                                         fc_activation="relu"))
+    model = MRPE(cfg)
+    mc = to_dict(cfg)
+    del mc["head"]["fc_activation"]
+    path = save_checkpoint(tmp_path / "old.pt", {"model": model.state_dict(), "model_config": mc,
+                                                 "obj_ids": [1], "n_freqs": 2})
+    net = build_model(load_checkpoint(path))
+    assert type(net.single_head.fc[2]) is torch.nn.ReLU and type(net.multi_head.fc[4]) is torch.nn.ReLU

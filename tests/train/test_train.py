@@ -111,6 +111,13 @@ def test_resume_after_kill_matches_uninterrupted(train_ds, train_refs, tmp_path,
     early = load_checkpoint(tmp_path / "full" / "snapshots" / "step_000002.pt")
     assert early["step"] == 2
     assert any(not torch.equal(v, ref[k]) for k, v in early["model"].items())
+    # resuming with the other pose-head activation would load the weights into different maths:
+    # the run identity refuses it
+    from mrpe_dr.config import ConfigError
+    other = Trainer(_cfg(train_ds, train_refs, tmp_path / "killed",
+                         extra + ["optim.steps=8", "model.head.fc_activation=relu"]))
+    with pytest.raises(ConfigError, match="fc_activation"):
+        other.run()
 
 
 _DDP_SCRIPT = r"""
