@@ -325,6 +325,44 @@ class MRPE(nn.Module):
         e = self.cfg.extractor
         return decode_geometry(G, e.feature, e.n_freqs)
 
+    def query(self, image: torch.Tensor, obj_index: torch.Tensor) -> tuple[dict, torch.Tensor]:
+        """Stage 1: the extractor's outputs (dict ``G, E, mask_visib, mask``) and
+        ``F_q = [G_q, E_q, I_q, M_q-, M_q+]`` (B, 2C_g+5, 64, 64) of crops (B,3,S,S)."""
+        ext = self.extractor(image, obj_index)
+        F_q = query_feature(ext["G"], ext["E"], resize_to_features(image, FEATURE_SIZE),
+                            ext["mask_visib"], ext["mask"])
+        return ext, F_q
+
+    def refine(self, F_q: torch.Tensor, obj_ids: torch.Tensor, R: torch.Tensor, t: torch.Tensor,
+               K_q: torch.Tensor, render_fn: RenderFn, n_iters: int) -> list:
+        """Stage 5: ``n_iters`` single-reference iterations from the pose ``R`` (B,3,3), ``t``
+        (B,3) of objects ``obj_ids`` (B,) (BOP ids): render ``F_m`` at the current pose with
+        ``K_q`` (B,3,3) at 64x64, the second head on ``concat(F_q, F_m)``, plain update.
+        Returns the list of ``(R_k, t_k)``, one per iteration; the input pose of every iteration
+        is detached (see the module docstring)."""
+        S = FEATURE_SIZE
+        refined = []
+        R_cur, t_cur = R, t
+        for _ in range(n_iters):
+            R_in, t_in = R_cur.detach(), t_cur.detach()
+            with torch.no_grad():
+                r = render_fn(obj_ids, R_in, t_in, K_q.detach(), S, S)
+            # own copies: the renderer may hand out views of its own buffers, and F_m is saved
+            # by autograd for the backward pass
+            coords = r["coords"].to(F_q, copy=True)
+            mask, mask_visib = r["mask"].to(F_q, copy=True), r["mask_visib"].to(F_q, copy=True)
+            color = None
+            if self.cfg.extractor.feature == "rgb":
+                if "color" not in r:
+                    raise ValueError("MRPE.forward: feature 'rgb' needs a render_fn that returns "
+                                     "'color' (wrap it with mrpe_dr.render.SurfaceColors)")
+                color = r["color"].to(F_q, copy=True)
+            F_m = render_feature(self.encode(coords, mask, R_in, K_q, color), mask_visib, mask)
+            dv_rot, dv_xyz = self.single_head(torch.cat((F_q, F_m), dim=1))
+            R_cur, t_cur = plain_update(dv_rot, dv_xyz, R_in, t_in, K_q, S)
+            refined.append((R_cur, t_cur))
+        return refined
+
     def forward(self, image: torch.Tensor, obj_index: torch.Tensor, K_q: torch.Tensor,
                 refs: ReferenceBank, render_fn: RenderFn | None = None,
                 n_iters: int | None = None) -> dict:
@@ -338,9 +376,7 @@ class MRPE(nn.Module):
             raise ValueError(f"K_q must be (B,3,3) = {(B, 3, 3)}, got {tuple(K_q.shape)}")
         obj_index = obj_index.to(device=image.device, dtype=torch.long)
         self.set_compute_device(image.device)
-        ext = self.extractor(image, obj_index)
-        F_q = query_feature(ext["G"], ext["E"], resize_to_features(image, S), ext["mask_visib"],
-                            ext["mask"])  # (B, 2C_g+5, 64, 64)
+        ext, F_q = self.query(image, obj_index)
 
         # --- multi-reference refinement (batched over B*M) + Algorithm 1
         refs_idx = obj_index.to(refs.R.device)
@@ -359,26 +395,8 @@ class MRPE(nn.Module):
 
         # --- single-reference refinement (pose detached between iterations)
         obj_ids = refs.obj_ids[refs_idx.cpu()]
-        refined = []
-        R_cur, t_cur = R_m, t_m
-        for _ in range(n_iters):
-            R_in, t_in = R_cur.detach(), t_cur.detach()
-            with torch.no_grad():
-                r = render_fn(obj_ids, R_in, t_in, K_q.detach(), S, S)
-            # own copies: the renderer may hand out views of its own buffers, and F_m is saved
-            # by autograd for the backward pass
-            coords = r["coords"].to(image, copy=True)
-            mask, mask_visib = r["mask"].to(image, copy=True), r["mask_visib"].to(image, copy=True)
-            color = None
-            if self.cfg.extractor.feature == "rgb":
-                if "color" not in r:
-                    raise ValueError("MRPE.forward: feature 'rgb' needs a render_fn that returns "
-                                     "'color' (wrap it with mrpe_dr.render.SurfaceColors)")
-                color = r["color"].to(image, copy=True)
-            F_m = render_feature(self.encode(coords, mask, R_in, K_q, color), mask_visib, mask)
-            dv_rot, dv_xyz = self.single_head(torch.cat((F_q, F_m), dim=1))
-            R_cur, t_cur = plain_update(dv_rot, dv_xyz, R_in, t_in, K_q, S)
-            refined.append((R_cur, t_cur))
+        refined = self.refine(F_q, obj_ids, R_m, t_m, K_q, render_fn, n_iters) if n_iters else []
+        R_cur, t_cur = refined[-1] if refined else (R_m, t_m)
 
         out = dict(ext)
         out.update(v_rot_c=v_rot, v_xyz_c=v_xyz, R_c=R_c, t_c=t_c, R_m=R_m, t_m=t_m, idx_R=idx_R,
