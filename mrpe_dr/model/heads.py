@@ -12,19 +12,22 @@ Architecture: three 3x3 stride-2 convs (64 -> 32 -> 16 -> 8 px), each GroupNorm 
 two FC, each followed by ``fc_activation`` (LeakyReLU(0.1) by default, ReLU as before); two FC
 branches, ``v_rot`` (6) and ``v_xyz`` (3).
 
-Why not ReLU in the FC layers (the paper does not name the activation): the first FC has a fan-in
-of 128 x 8 x 8 = 8192 non-negative inputs, so one AdamW step (every weight moves by ~lr in the
-sign of its gradient) shifts a unit's pre-activation by up to lr x sum(x), the same way for every
-sample; at lr 1e-3 a few such steps push a unit below zero for all inputs and a ReLU unit then never
-gets a gradient again. Measured (bench-one, CPU recipe): all 256 first-FC units of the
-single-reference head dead by step 500, so refinement returned a constant update for every input;
-the multi-reference head kept 28 of 256. A leaky unit keeps a gradient (and Adam's normalised step
-does not care that it is 10x smaller), so it can come back. The branches' last layers are
-zero-initialised and ``v_rot = IDENTITY_6D + branch``, so at initialisation every head predicts
-exactly the identity rotation and ``v_xyz = 0`` ("no update"): the MRPE candidates then equal the
-references transferred by Algorithm 1 and refinement leaves the pose unchanged. (Zero output
-weights mean the layers below get no gradient on the very first step; the output layers do, so
-training moves off the zero point at once, as with zero-initialised residual branches.)
+Why not ReLU in the FC layers (the paper does not name the activation): the first FC has a
+fan-in of 128 x 8 x 8 = 8192 non-negative inputs (CPU widths; 16384 with the paper's), so one
+AdamW step (every weight moves by ~lr in the sign of its gradient) shifts a unit's pre-activation
+by up to lr x sum(x), the same way for every sample; at lr 1e-3 a few such steps push a unit
+below zero for all inputs, and a ReLU unit then never gets a gradient again. Measured (bench-one,
+CPU recipe): all 256 first-FC units of the single-reference head dead by step 500, so refinement
+returned a constant update for every input; the multi-reference head kept 28 of 256. A leaky
+unit keeps a gradient (and Adam's normalised step does not care that it is 10x smaller), so it
+can come back.
+
+The branches' last layers are zero-initialised and ``v_rot = IDENTITY_6D + branch``, so at
+initialisation every head predicts exactly the identity rotation and ``v_xyz = 0`` ("no
+update"): the MRPE candidates then equal the references transferred by Algorithm 1 and
+refinement leaves the pose unchanged. (Zero output weights mean the layers below get no gradient
+on the very first step; the output layers do, so training moves off the zero point at once, as
+with zero-initialised residual branches.)
 """
 
 from __future__ import annotations
@@ -43,8 +46,8 @@ FC_ACTIVATIONS = ("leaky_relu", "relu")
 LEAKY_SLOPE = 0.1
 """Negative slope of the 'leaky_relu' FC activation."""
 
-__all__ = ["FC_ACTIVATIONS", "PoseHeadConfig", "PoseHead", "multi_reference_channels", "single_reference_channels",
-           "query_feature", "reference_feature", "render_feature"]
+__all__ = ["FC_ACTIVATIONS", "PoseHeadConfig", "PoseHead", "multi_reference_channels",
+           "single_reference_channels", "query_feature", "reference_feature", "render_feature"]
 
 
 @dataclass

@@ -25,8 +25,10 @@ def _poses(B=6, seed=0):
     return R, t
 
 
-@pytest.mark.parametrize("kind,comp,size", [("depth_far", "depth_rel", 0.04), ("depth_near", "depth_rel", 0.04),
-                                            ("rotation", "rot_deg", 7.0), ("lateral", "lateral_mm", 6.0)])
+@pytest.mark.parametrize("kind,comp,size", [("depth_far", "depth_rel", 0.04),
+                                            ("depth_near", "depth_rel", 0.04),
+                                            ("rotation", "rot_deg", 7.0),
+                                            ("lateral", "lateral_mm", 6.0)])
 def test_perturbation_has_exactly_the_requested_error(kind, comp, size):
     R, t = _poses()
     R2, t2 = er.perturb_pose(R, t, kind, depth=0.04, rotation_deg=7.0, lateral_mm=6.0,
