@@ -140,7 +140,7 @@ def evaluate_refinement(net, refs, batches, render_fn, iters: int = 3, depth: fl
             stages += [(f"iter_{k + 1}", R, t) for k, (R, t) in enumerate(out["refined"])]
             for name, R, t in stages:
                 stage_err.setdefault(name, []).append(pose_errors(R.float(), t.float(), R_gt, t_gt))
-            _, F_q = net.query(b["image"], b["obj_index"].long())
+            F_q = out["F_q"]  # the query feature of this forward: the extractor runs once
             for kind in PERTURBATIONS:
                 R0, t0 = perturb_pose(R_gt, t_gt, kind, depth, rotation_deg, lateral_mm, g)
                 steps = net.refine(F_q, b["obj_id"], R0, t0, b["K"], render_fn, iters)

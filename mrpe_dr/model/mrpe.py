@@ -28,7 +28,8 @@ Stages (paper, Method; DESIGN points 3-6):
    the earlier stages through the pose. ``n_iters`` defaults to ``cfg.n_iters_train`` in train
    mode and ``cfg.n_iters_test`` in eval mode.
 
-Returned dict: ``G, E, mask_visib, mask`` (extractor, 64x64); ``v_rot_c`` (B,M,6),
+Returned dict: ``G, E, mask_visib, mask`` (extractor, 64x64); ``F_q`` (the query feature);
+``v_rot_c`` (B,M,6),
 ``v_xyz_c`` (B,M,3); ``R_c, t_c`` (candidates); ``R_m, t_m, idx_R, idx_t`` (medoid, indices of
 the chosen candidates); ``refined``: list of ``(R_k (B,3,3), t_k (B,3))``, one per iteration;
 ``R, t``: the final pose (the last refined one, the medoid when ``n_iters = 0``).
@@ -399,6 +400,6 @@ class MRPE(nn.Module):
         R_cur, t_cur = refined[-1] if refined else (R_m, t_m)
 
         out = dict(ext)
-        out.update(v_rot_c=v_rot, v_xyz_c=v_xyz, R_c=R_c, t_c=t_c, R_m=R_m, t_m=t_m, idx_R=idx_R,
+        out.update(F_q=F_q, v_rot_c=v_rot, v_xyz_c=v_xyz, R_c=R_c, t_c=t_c, R_m=R_m, t_m=t_m, idx_R=idx_R,
                    idx_t=idx_t, refined=refined, R=R_cur, t=t_cur)
         return out
