@@ -1,4 +1,7 @@
-# Benchmark training: the CPU default network, 5000 steps of batch 16 (~1.9 h on 2 cores).
+# Benchmark training: the CPU default network and the bench-one recipe (lr 1e-3, live LeakyReLU
+# heads, bf16 where the CPU has it), batch 16, for 120 minutes of training time, the issue's 2-hour
+# budget (the schedule runs over the time; `steps` is only an upper bound). The 2026-12-14 run had
+# 5000 steps at lr 4e-4 (110 min, fp32, ReLU heads that died).
 out: runs/bench/train
 data:
   dataset: data/bench
@@ -16,10 +19,11 @@ model:
   precision: auto           # bf16 autocast where the CPU has AMX / AVX-512 BF16 (~1.8x), else fp32
   channels_last: true
 optim:
-  lr: 4.0e-4
-  steps: 5000
+  lr: 1.0e-3
+  steps: 20000
   batch_size: 16
-  warmup_steps: 100
+  warmup_steps: 50
+  time_budget_min: 120
 seed: 0
 log_every: 10
 ckpt_every: 100
