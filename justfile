@@ -50,6 +50,11 @@ bench-lm *ARGS:
 # the same run (shared with bench-lm; resumes), read for the LM-O-like scene
 bench-lmo *ARGS: (bench-lm ARGS)
 
+# curve afterwards: just learning-curve runs/bench_long/train/snapshots runs/bench_long/train/last.pt --out runs/bench_long/curve
+# the long run (issue 15 item 6): bench-lm's data and recipe for 480 min of training (~8 h); stop any time, rerun to resume
+bench-lm-long *ARGS:
+    {{python}} -m mrpe_dr.demo --data data/bench --out runs/bench_long --synth-config configs/bench/synth.yaml --train-config configs/bench/train_long.yaml {{ARGS}}
+
 # benchmark run on the 21 YCB-Video meshes of ../shared/data/ycbv_models (skipped where absent)
 bench-ycbv *ARGS:
     @if [ -d ../shared/data/ycbv_models ]; then {{python}} -m mrpe_dr.demo --data data/bench_ycbv --out runs/bench_ycbv --synth-config configs/bench/synth_ycbv.yaml --train-config configs/bench/train_ycbv.yaml {{ARGS}}; else echo "bench-ycbv: skipped, ../shared/data/ycbv_models is absent"; fi

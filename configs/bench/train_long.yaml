@@ -1,0 +1,32 @@
+# The long run of issue 15 item 6: the bench-lm recipe (configs/bench/train.yaml) with a 4x time
+# budget, 480 minutes of training time, so the learning curve shows where the recipe converges and
+# at which point each target would be met. One cosine schedule over the whole 8 hours (not the
+# 2-hour run resumed: that would restart the schedule). Stop and resume it as often as needed
+# (`just bench-lm-long` again continues from runs/bench_long/train/last.pt; checkpoints every 100
+# steps); snapshots every 1000 steps feed `just learning-curve`.
+out: runs/bench_long/train
+data:
+  dataset: data/bench
+  split: train_pbr
+  refs: runs/bench_long/refs
+  min_visib_fract: 0.2
+  num_workers: 1
+model:
+  extractor:
+    backbone: resnet
+    input_size: 128
+    n_freqs: 5
+  n_iters_train: 2
+  n_iters_test: 4
+  precision: auto           # bf16 autocast where the CPU has AMX / AVX-512 BF16 (~1.8x), else fp32
+  channels_last: true
+optim:
+  lr: 1.0e-3
+  steps: 80000
+  batch_size: 16
+  warmup_steps: 50
+  time_budget_min: 480
+seed: 0
+log_every: 10
+ckpt_every: 100
+snapshot_every: 1000  # weights every 1000 steps in train/snapshots, for `just learning-curve`
