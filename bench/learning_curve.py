@@ -15,6 +15,14 @@ reused, so a rerun with more checkpoints only evaluates the new ones.
 Writes ``OUT/curve.json`` (one row per step), ``OUT/curve.md`` (the table) and ``OUT/curve.png``
 (ADD(-S) 0.1d and AUC per scene and the coordinate error of G_q in % of the diameter against
 the training step).
+
+Where would a target be met? ``curve.md`` and ``curve.json`` also hold, for each of issue 15's
+targets (coordinate error <= 10 % d, scene 1 ADD(-S) 0.1d >= 80 %, scene 2 >= 50 %), a power
+law fitted by least squares in log-log to the *gap* (coordinate error; 100 - ADD(-S)) against
+the training minutes of each checkpoint (``train_time_s``), and the training time at which the
+fit meets the target. A power law is the usual shape of such curves (error ~ compute^-b); with a
+handful of noisy points it is a rough guide, not a promise, and only points from
+``--fit-from-min`` on enter the fit (the first minutes follow another law).
 """
 
 from __future__ import annotations
@@ -27,7 +35,15 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-__all__ = ["checkpoint_list", "curve_rows", "format_table", "main"]
+import math
+
+__all__ = ["checkpoint_list", "curve_rows", "format_table", "power_law_fit", "extrapolate",
+           "format_extrapolation", "TARGETS", "main"]
+
+#: issue 15's targets: (row key, name, target value, True where higher is better)
+TARGETS = [("coord_err_pct_d", "coord err (% d) <= 10", 10.0, False),
+           ("add_0.1d_s1", "scene 1 ADD(-S) 0.1d >= 80 %", 80.0, True),
+           ("add_0.1d_s2", "scene 2 ADD(-S) 0.1d >= 50 %", 50.0, True)]
 
 
 def checkpoint_list(paths: list[str]) -> list[Path]:
@@ -48,13 +64,17 @@ def checkpoint_list(paths: list[str]) -> list[Path]:
 
 def curve_rows(out: Path, scenes: list[int]) -> list[dict]:
     """One row per ``OUT/step_NNNNNN`` folder with finished results: ``step``, per scene ``S``
-    ``add_0.1d_sS``, ``auc_sS``, ``ar_sS`` (%), ``ms_per_object_sS``, and from the feature report
+    ``add_0.1d_sS``, ``auc_sS``, ``ar_sS`` (%), ``ms_per_object_sS``, ``train_min`` (the
+    checkpoint's summed training step time, from ``checkpoint.json``), and from the feature report
     ``coord_err_pct_d``, ``px_within_0.1d``, ``iou_visib`` (missing values are None)."""
     rows = []
     for d in sorted(out.glob("step_*")):
         if not d.is_dir():
             continue
         row = {"step": int(d.name.removeprefix("step_"))}
+        cp = d / "checkpoint.json"
+        tt = json.loads(cp.read_text()).get("train_time_s") if cp.exists() else None
+        row["train_min"] = None if tt is None else tt / 60.0
         for s in scenes:
             mp = d / f"eval_s{s}" / "metrics.json"
             m = json.loads(mp.read_text()) if mp.exists() else {}
@@ -75,11 +95,11 @@ def curve_rows(out: Path, scenes: list[int]) -> list[dict]:
 
 def format_table(rows: list[dict], scenes: list[int]) -> str:
     """Markdown table of :func:`curve_rows`."""
-    cols = ["step"]
+    cols = ["step", "train_min"]
     for s in scenes:
         cols += [f"add_0.1d_s{s}", f"auc_s{s}", f"ar_s{s}"]
     cols += ["coord_err_pct_d", "px_within_0.1d", "iou_visib"]
-    names = {"step": "step", "coord_err_pct_d": "coord err (% d)",
+    names = {"step": "step", "train_min": "train min", "coord_err_pct_d": "coord err (% d)",
              "px_within_0.1d": "px within 0.1 d (%)", "iou_visib": "IoU modal (%)"}
     for s in scenes:
         names.update({f"add_0.1d_s{s}": f"scene {s} ADD(-S) 0.1d", f"auc_s{s}": f"scene {s} AUC",
@@ -87,6 +107,73 @@ def format_table(rows: list[dict], scenes: list[int]) -> str:
     fmt = lambda v: "-" if v is None else (str(v) if isinstance(v, int) else f"{v:.1f}")
     lines = ["| " + " | ".join(names[c] for c in cols) + " |", "|" + "---|" * len(cols)]
     lines += ["| " + " | ".join(fmt(r.get(c)) for c in cols) + " |" for r in rows]
+    return "\n".join(lines)
+
+
+def power_law_fit(x: list[float], y: list[float]) -> tuple[float, float]:
+    """Least-squares fit of ``y = a * x**b`` in log-log: ``log y = log a + b log x``.
+
+    Args:
+        x, y: (N,) positive values, N >= 2 with at least two distinct x.
+    Returns:
+        ``(a, b)``.
+    """
+    if len(x) != len(y) or len(x) < 2:
+        raise ValueError(f"power_law_fit: need >= 2 (x, y) pairs, got {len(x)} and {len(y)}")
+    if min(x) <= 0 or min(y) <= 0:
+        raise ValueError("power_law_fit: x and y must be > 0")
+    lx, ly = [math.log(v) for v in x], [math.log(v) for v in y]
+    mx, my = sum(lx) / len(lx), sum(ly) / len(ly)
+    sxx = sum((u - mx) ** 2 for u in lx)
+    if sxx == 0:
+        raise ValueError("power_law_fit: all x are equal")
+    b = sum((u - mx) * (v - my) for u, v in zip(lx, ly)) / sxx
+    return math.exp(my - b * mx), b
+
+
+def extrapolate(rows: list[dict], targets=TARGETS, fit_from_min: float = 0.0) -> list[dict]:
+    """For each target, the power law of :func:`power_law_fit` through the gap to perfection
+    (the value where lower is better, ``100 - value`` where higher is better) against
+    ``train_min``, over the rows from ``fit_from_min`` minutes on that have both.
+
+    Returns one dict per target: ``key``, ``target`` (name), ``n_points``, ``a``, ``b`` (None
+    below 3 points), ``last_min`` and ``last_value`` (the latest point), ``reached_at_min`` (the
+    minutes at which a point first met the target, else None) and ``predicted_min`` (where the
+    fit meets it; ``inf`` when the fitted gap does not shrink, None without a fit).
+    """
+    out = []
+    for key, name, target, higher in targets:
+        pts = [(r["train_min"], r[key]) for r in rows
+               if r.get("train_min") is not None and r.get(key) is not None
+               and r["train_min"] >= fit_from_min]
+        pts.sort()
+        gap = lambda v: (100.0 - v) if higher else v
+        met = [t for t, v in pts if (v >= target if higher else v <= target)]
+        e = {"key": key, "target": name, "n_points": len(pts), "a": None, "b": None,
+             "last_min": pts[-1][0] if pts else None, "last_value": pts[-1][1] if pts else None,
+             "reached_at_min": met[0] if met else None, "predicted_min": None}
+        usable = [(t, gap(v)) for t, v in pts if t > 0 and gap(v) > 0]
+        if len(usable) >= 3 and len({t for t, _ in usable}) >= 2:
+            a, b = power_law_fit([t for t, _ in usable], [g for _, g in usable])
+            e["a"], e["b"] = a, b
+            g_target = gap(target)
+            e["predicted_min"] = (math.exp(math.log(g_target / a) / b) if b < 0 and g_target > 0
+                                  else math.inf)
+        out.append(e)
+    return out
+
+
+def format_extrapolation(ex: list[dict]) -> str:
+    """Markdown table of :func:`extrapolate`."""
+    f = lambda v, p=1: ("-" if v is None else "never" if v == math.inf
+                        else f"{v:.2g}" if v >= 1e5 else f"{v:.{p}f}")
+    lines = ["| target | points | last (min: value) | fit: gap = a * min^b | met at (min) | "
+             "fit meets it at (min) |", "|---|---|---|---|---|---|"]
+    for e in ex:
+        fit = "-" if e["a"] is None else f"{e['a']:.3g} * min^{e['b']:.3f}"
+        last = "-" if e["last_min"] is None else f"{e['last_min']:.0f}: {e['last_value']:.1f}"
+        lines.append(f"| {e['target']} | {e['n_points']} | {last} | {fit} | "
+                     f"{f(e['reached_at_min'], 0)} | {f(e['predicted_min'], 0)} |")
     return "\n".join(lines)
 
 
@@ -120,6 +207,9 @@ def main(argv: list[str] | None = None) -> int:
                     help="evaluate only the first N images of each scene (0: all)")
     ap.add_argument("--feature-items", type=int, default=300,
                     help="instances sampled for the feature report (0: no feature report)")
+    ap.add_argument("--fit-from-min", type=float, default=0.0,
+                    help="fit the extrapolation to the checkpoints from this many training "
+                         "minutes on (default 0: all)")
     a = ap.parse_intermixed_args(argv)
 
     from mrpe_dr import eval as ev
@@ -134,14 +224,15 @@ def main(argv: list[str] | None = None) -> int:
         steps = {}
         for ck in cks:
             c = load_checkpoint(ck)
-            steps[ck] = (int(c.get("step", 0)), a.dataset or str(c.get("dataset", "")))
+            steps[ck] = (int(c.get("step", 0)), a.dataset or str(c.get("dataset", "")),
+                         c.get("train_time_s"))
             del c
     except (FileNotFoundError, CheckpointError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     out = Path(a.out)
     seen = {}
-    for ck, (step, dataset) in steps.items():
+    for ck, (step, dataset, train_time_s) in steps.items():
         if step in seen:
             print(f"skipping {ck}: step {step} is also {seen[step]}", flush=True)
             continue
@@ -150,6 +241,10 @@ def main(argv: list[str] | None = None) -> int:
             print(f"error: {ck} records no dataset; pass --dataset", file=sys.stderr)
             return 2
         d = out / f"step_{step:06d}"
+        if train_time_s is not None:
+            d.mkdir(parents=True, exist_ok=True)
+            atomic_write_text(d / "checkpoint.json", json.dumps(
+                {"checkpoint": str(ck), "step": step, "train_time_s": float(train_time_s)}) + "\n")
         for s in a.scenes:
             eo = d / f"eval_s{s}"
             if (eo / "metrics.json").exists():
@@ -168,11 +263,21 @@ def main(argv: list[str] | None = None) -> int:
                 return rc
     rows = curve_rows(out, a.scenes)
     table = format_table(rows, a.scenes)
+    ex = extrapolate(rows, [t for t in TARGETS if t[0] in rows[0]] if rows else [],
+                     a.fit_from_min)
+    ex_md = format_extrapolation(ex)
     atomic_write_text(out / "curve.json", json.dumps(rows, indent=1) + "\n")
+    # JSON has no infinity: a fit that never meets its target is "never": true
+    ex_json = [e | {"predicted_min": None if e["predicted_min"] == math.inf else e["predicted_min"],
+                    "never": e["predicted_min"] == math.inf} for e in ex]
+    atomic_write_text(out / "extrapolation.json", json.dumps(ex_json, indent=1) + "\n")
     atomic_write_text(out / "curve.md", f"# Learning curve ({', '.join(map(str, cks))})\n\n"
-                                        f"{table}\n")
+                                        f"{table}\n\n## Where the targets would be met "
+                                        f"(power law in training minutes, points from "
+                                        f"{a.fit_from_min:g} min on)\n\n{ex_md}\n")
     save_png(out / "curve.png", _plot(rows, a.scenes, f"accuracy vs training step ({out})"))
     print("\n" + table)
+    print("\n" + ex_md)
     print(f"\nwrote {out / 'curve.md'}, {out / 'curve.png'}")
     return 0
 

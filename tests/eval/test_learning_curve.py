@@ -3,8 +3,10 @@ evaluations' own metrics, reuse on rerun, clear errors."""
 
 import importlib.util
 import json
+import math
 from pathlib import Path
 
+import pytest
 import torch
 
 REPO = Path(__file__).resolve().parents[2]
@@ -16,6 +18,7 @@ _spec.loader.exec_module(lc)
 def _later_checkpoint(src: Path, dst: Path, step: int) -> Path:
     ck = torch.load(src, weights_only=False)
     ck["step"] = step
+    ck["train_time_s"] = 60.0 * (step + 1)
     g = torch.Generator().manual_seed(step)
     for k, v in ck["model"].items():
         if v.is_floating_point() and v.ndim > 1:
@@ -53,6 +56,10 @@ def test_curve_of_two_checkpoints(tiny_ds, tiny_ckpt, tmp_path, capsys):
     # the two checkpoints gave different poses
     res = [(out / f"step_{s:06d}" / "eval_s1" / "results.csv").read_text() for s in (0, 5)]
     assert res[0] != res[1]
+    assert [r["train_min"] for r in rows] == [1.0, 6.0]
+    ex = json.loads((out / "extrapolation.json").read_text())
+    assert [e["key"] for e in ex] == ["coord_err_pct_d", "add_0.1d_s1", "add_0.1d_s2"]
+    assert all(e["n_points"] == 2 and e["a"] is None for e in ex)  # two points: no fit
     assert (out / "curve.png").stat().st_size > 1000
     assert "| 5 |" in (out / "curve.md").read_text()
 
@@ -69,12 +76,12 @@ def test_curve_of_two_checkpoints(tiny_ds, tiny_ckpt, tmp_path, capsys):
 
 
 def test_format_table_by_hand():
-    rows = [{"step": 500, "add_0.1d_s1": 12.5, "auc_s1": 40.0, "ar_s1": None,
+    rows = [{"step": 500, "train_min": 4.25, "add_0.1d_s1": 12.5, "auc_s1": 40.0, "ar_s1": None,
              "coord_err_pct_d": 33.333, "px_within_0.1d": 2.0, "iou_visib": 70.0}]
     t = lc.format_table(rows, [1]).splitlines()
-    assert t[0] == ("| step | scene 1 ADD(-S) 0.1d | scene 1 AUC | scene 1 AR | coord err (% d) | "
+    assert t[0] == ("| step | train min | scene 1 ADD(-S) 0.1d | scene 1 AUC | scene 1 AR | coord err (% d) | "
                     "px within 0.1 d (%) | IoU modal (%) |")
-    assert t[2] == "| 500 | 12.5 | 40.0 | - | 33.3 | 2.0 | 70.0 |"
+    assert t[2] == "| 500 | 4.2 | 12.5 | 40.0 | - | 33.3 | 2.0 | 70.0 |"
 
 
 def test_missing_checkpoint_is_a_clear_error(tmp_path, capsys):
@@ -83,3 +90,42 @@ def test_missing_checkpoint_is_a_clear_error(tmp_path, capsys):
     (tmp_path / "empty").mkdir()
     assert lc.main([str(tmp_path / "empty"), "--out", str(tmp_path / "o")]) == 2
     assert "no *.pt checkpoint" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("a,b", [(40.0, -0.5), (3.0, 0.25), (1e3, -2.0)])
+def test_power_law_fit_recovers_exact_laws(a, b):
+    x = [1.0, 2.5, 7.0, 30.0, 200.0]
+    fa, fb = lc.power_law_fit(x, [a * v ** b for v in x])
+    assert fa == pytest.approx(a, rel=1e-9) and fb == pytest.approx(b, abs=1e-12)
+
+
+def test_power_law_fit_rejects_bad_input():
+    with pytest.raises(ValueError, match=">= 2"):
+        lc.power_law_fit([1.0], [1.0])
+    with pytest.raises(ValueError, match="> 0"):
+        lc.power_law_fit([0.0, 1.0], [1.0, 2.0])
+    with pytest.raises(ValueError, match="all x are equal"):
+        lc.power_law_fit([2.0, 2.0], [1.0, 2.0])
+
+
+def test_extrapolate_by_hand():
+    # coord err = 40 * t^-0.5: 10 % d at t = 16 min. ADD s1 = 100 - 80 * t^-0.5: 80 % at
+    # t = (80 / 20)^2 = 16 min. ADD s2 flat at 30 %: never 50 %.
+    ts = [1.0, 4.0, 9.0]
+    rows = [{"step": i, "train_min": t, "coord_err_pct_d": 40 * t ** -0.5,
+             "add_0.1d_s1": 100 - 80 * t ** -0.5, "add_0.1d_s2": 30.0} for i, t in enumerate(ts)]
+    rows.append({"step": 9, "train_min": None, "coord_err_pct_d": 1.0})  # no time: left out
+    ce, s1, s2 = lc.extrapolate(rows)
+    assert ce["n_points"] == 3 and ce["b"] == pytest.approx(-0.5)
+    assert ce["predicted_min"] == pytest.approx(16.0) and ce["reached_at_min"] is None
+    assert (ce["last_min"], ce["last_value"]) == (9.0, pytest.approx(40 / 3))
+    assert s1["predicted_min"] == pytest.approx(16.0)
+    assert s2["b"] == pytest.approx(0.0, abs=1e-12) and s2["predicted_min"] == math.inf
+    # a target met by a point is reported at the first such point
+    rows[2]["coord_err_pct_d"] = 9.0
+    assert lc.extrapolate(rows)[0]["reached_at_min"] == 9.0
+    # fit_from_min drops the early points: two left, no fit
+    ce = lc.extrapolate(rows, fit_from_min=2.0)[0]
+    assert ce["n_points"] == 2 and ce["a"] is None and ce["predicted_min"] is None
+    md = lc.format_extrapolation(lc.extrapolate(rows[:3]))
+    assert "| coord err (% d) <= 10 | 3 | 9: 9.0 |" in md and "| never |" in md
