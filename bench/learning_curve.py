@@ -16,7 +16,7 @@ Writes ``OUT/curve.json`` (one row per step), ``OUT/curve.md`` (the table) and `
 (ADD(-S) 0.1d and AUC per scene and the coordinate error of G_q in % of the diameter against
 the training step).
 
-Where would a target be met? ``curve.md`` and ``curve.json`` also hold, for each of issue 15's
+Where would a target be met? ``curve.md`` and ``extrapolation.json`` also hold, for each of issue 15's
 targets (coordinate error <= 10 % d, scene 1 ADD(-S) 0.1d >= 80 %, scene 2 >= 50 %), a power
 law fitted by least squares in log-log to the *gap* (coordinate error; 100 - ADD(-S)) against
 the training minutes of each checkpoint (``train_time_s``), and the training time at which the
@@ -29,13 +29,14 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 from pathlib import Path
 
+import numpy as np
+
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
-
-import math
 
 __all__ = ["checkpoint_list", "curve_rows", "format_table", "power_law_fit", "extrapolate",
            "format_extrapolation", "TARGETS", "main"]
@@ -122,13 +123,10 @@ def power_law_fit(x: list[float], y: list[float]) -> tuple[float, float]:
         raise ValueError(f"power_law_fit: need >= 2 (x, y) pairs, got {len(x)} and {len(y)}")
     if min(x) <= 0 or min(y) <= 0:
         raise ValueError("power_law_fit: x and y must be > 0")
-    lx, ly = [math.log(v) for v in x], [math.log(v) for v in y]
-    mx, my = sum(lx) / len(lx), sum(ly) / len(ly)
-    sxx = sum((u - mx) ** 2 for u in lx)
-    if sxx == 0:
+    if len(set(x)) < 2:
         raise ValueError("power_law_fit: all x are equal")
-    b = sum((u - mx) * (v - my) for u, v in zip(lx, ly)) / sxx
-    return math.exp(my - b * mx), b
+    b, log_a = np.polyfit(np.log(x), np.log(y), 1)
+    return math.exp(log_a), float(b)
 
 
 def extrapolate(rows: list[dict], targets=TARGETS, fit_from_min: float = 0.0) -> list[dict]:
@@ -157,8 +155,10 @@ def extrapolate(rows: list[dict], targets=TARGETS, fit_from_min: float = 0.0) ->
             a, b = power_law_fit([t for t, _ in usable], [g for _, g in usable])
             e["a"], e["b"] = a, b
             g_target = gap(target)
-            e["predicted_min"] = (math.exp(math.log(g_target / a) / b) if b < 0 and g_target > 0
-                                  else math.inf)
+            # log of the minutes where a * t^b = g_target; a gap that barely shrinks (b -> 0-)
+            # puts it beyond any float: never
+            log_t = math.log(g_target / a) / b if b < 0 and g_target > 0 else math.inf
+            e["predicted_min"] = math.exp(log_t) if log_t < 700 else math.inf
         out.append(e)
     return out
 
