@@ -115,7 +115,8 @@ def _wrap_pi(a: torch.Tensor) -> torch.Tensor:
     return torch.atan2(torch.sin(a), torch.cos(a))
 
 
-def decode_positional_encoding(g: torch.Tensor, n_freqs: int = 5, dim: int = 3) -> torch.Tensor:
+def decode_positional_encoding(g: torch.Tensor, n_freqs: int = 5, dim: int = 3,
+                               min_amplitude: float = 0.0) -> torch.Tensor:
     """Coordinates from their positional encoding, coarse to fine (inverse of
     :func:`positional_encoding` on ``(-1, 1]``).
 
@@ -125,8 +126,17 @@ def decode_positional_encoding(g: torch.Tensor, n_freqs: int = 5, dim: int = 3) 
     (2^k pi)``. With noisy predictions the fine frequencies sharpen the estimate as long as the
     previous level is within ``1 / 2^k`` of the truth (the unwrapping assumption).
 
+    A frequency a network has not learnt is predicted as (sin, cos) ~ (0, 0), the L1 optimum for
+    a phase it cannot tell: its phase is noise, and unwrapping through it moves the estimate by up
+    to half its period (levels 1..4 together: up to 0.94 of the [-1, 1] range). With
+    ``min_amplitude > 0`` level ``k`` is used for an element only if its amplitude
+    ``sqrt(sin^2 + cos^2)`` is at least ``min_amplitude`` and every coarser level was used (the
+    chain of unwrapping stops at the first unsure level); level 0 is always used. 0 (default):
+    every level, the exact inverse.
+
     Args:
         g: (..., 2 * dim * n_freqs) encoding in the channel layout of :func:`positional_encoding`.
+        min_amplitude: the amplitude a level needs to be used (0: all levels).
     Returns:
         (..., dim) coordinates.
     """
@@ -134,13 +144,22 @@ def decode_positional_encoding(g: torch.Tensor, n_freqs: int = 5, dim: int = 3) 
         raise ValueError(f"expected {2 * dim * n_freqs} channels for n_freqs={n_freqs}, got {g.shape[-1]}")
     gk = g.reshape(*g.shape[:-1], n_freqs, 2, dim)
     x = torch.atan2(gk[..., 0, 0, :], gk[..., 0, 1, :]) / math.pi
+    use = None
     for k in range(1, n_freqs):
         w = (2.0 ** k) * math.pi
-        phase = torch.atan2(gk[..., k, 0, :], gk[..., k, 1, :])
-        x = x + _wrap_pi(phase - w * x) / w
+        s, c = gk[..., k, 0, :], gk[..., k, 1, :]
+        step = _wrap_pi(torch.atan2(s, c) - w * x) / w
+        if min_amplitude > 0:
+            ok = (s * s + c * c) >= min_amplitude ** 2
+            use = ok if use is None else use & ok
+            step = torch.where(use, step, torch.zeros_like(step))
+        x = x + step
     return x
 
 
-def decode_positional_encoding_image(G: torch.Tensor, n_freqs: int = 5) -> torch.Tensor:
-    """(B, 6N, H, W) encoded image -> (B, 3, H, W) normalised coordinates."""
-    return decode_positional_encoding(G.movedim(-3, -1), n_freqs).movedim(-1, -3)
+def decode_positional_encoding_image(G: torch.Tensor, n_freqs: int = 5,
+                                     min_amplitude: float = 0.0) -> torch.Tensor:
+    """(B, 6N, H, W) encoded image -> (B, 3, H, W) normalised coordinates
+    (:func:`decode_positional_encoding`, ``min_amplitude`` as there)."""
+    return decode_positional_encoding(G.movedim(-3, -1), n_freqs,
+                                      min_amplitude=min_amplitude).movedim(-1, -3)

@@ -101,18 +101,21 @@ def encode_geometry(coords: torch.Tensor, mask: torch.Tensor, feature: str = "pe
     raise ValueError(f"unknown geometric feature {feature!r} (expected one of {list(FEATURE_TYPES)})")
 
 
-def decode_geometry(G: torch.Tensor, feature: str = "pe", n_freqs: int = 5) -> torch.Tensor:
+def decode_geometry(G: torch.Tensor, feature: str = "pe", n_freqs: int = 5,
+                    min_amplitude: float = 0.0) -> torch.Tensor:
     """Normalized object coordinates (...,3,H,W) from a geometric feature image (...,C_g,H,W):
     the inverse of :func:`encode_geometry` on the object (coarse-to-fine phase unwrapping for the
-    PE types, :func:`~mrpe_dr.geometry.encoding.decode_positional_encoding`)."""
+    PE types, :func:`~mrpe_dr.geometry.encoding.decode_positional_encoding`, whose
+    ``min_amplitude`` skips the frequencies predicted with less amplitude)."""
     if feature == "xyz":
         return G
     if feature == "xyz_ray":
         return G[..., :3, :, :]
     if feature == "pe":
-        return decode_positional_encoding_image(G, n_freqs)
+        return decode_positional_encoding_image(G, n_freqs, min_amplitude)
     if feature == "pe_ray":
-        x = decode_positional_encoding(G.movedim(-3, -1), n_freqs, dim=6).movedim(-1, -3)
+        x = decode_positional_encoding(G.movedim(-3, -1), n_freqs, dim=6,
+                                       min_amplitude=min_amplitude).movedim(-1, -3)
         return x[..., :3, :, :]
     if feature == "rgb":
         raise ValueError("feature 'rgb' holds colours, not coordinates: nothing to decode (the PnP "

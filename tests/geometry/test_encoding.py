@@ -97,3 +97,31 @@ def test_decode_fine_levels_fix_coarse_noise():
     dec = decode_positional_encoding(enc.reshape(500, 30), 5)
     assert (coarse_only - x).abs().mean() > 0.01
     assert (dec - x).abs().max() < 1e-9
+
+
+def test_decode_min_amplitude_stops_at_unlearnt_levels():
+    """Levels predicted with a small amplitude (an unlearnt frequency: random phase, ~0 output)
+    are skipped, and so is every finer level; with min_amplitude 0 they move the estimate."""
+    from mrpe_dr.geometry.encoding import decode_positional_encoding, positional_encoding
+
+    g = torch.Generator().manual_seed(1)
+    x = torch.rand(400, 3, generator=g, dtype=torch.float64) * 1.8 - 0.9
+    enc = positional_encoding(x, 4).reshape(400, 4, 2, 3)
+    # level 2 (2^2 pi x): random phase at amplitude 0.2; level 3 exact (must then be skipped too,
+    # since unwrapping it needs level 2)
+    ph = torch.rand(400, 3, generator=g, dtype=torch.float64) * 2 * torch.pi
+    enc[:, 2, 0], enc[:, 2, 1] = 0.2 * torch.sin(ph), 0.2 * torch.cos(ph)
+    enc = enc.reshape(400, 24)
+    exact2 = decode_positional_encoding(positional_encoding(x, 2), 2)  # levels 0, 1 only
+    gated = decode_positional_encoding(enc, 4, min_amplitude=0.5)
+    torch.testing.assert_close(gated, exact2)
+    torch.testing.assert_close(gated, x)
+    plain = decode_positional_encoding(enc, 4)
+    assert (plain - x).abs().max() > 0.05          # the random level-2 phase moved it
+    # hand case, one coordinate: x = 0.3, level 1 at amplitude 0.4 -> kept at 0.3, not at 0.5
+    e = positional_encoding(torch.tensor([[0.3]], dtype=torch.float64), 2).reshape(2, 2)
+    e[1] = 0.4 * e[1]
+    e[0, 0], e[0, 1] = math.sin(math.pi * 0.32), math.cos(math.pi * 0.32)  # level 0 says 0.32
+    e = e.reshape(1, 4)
+    assert abs(float(decode_positional_encoding(e, 2, dim=1, min_amplitude=0.3)) - 0.3) < 1e-9
+    assert abs(float(decode_positional_encoding(e, 2, dim=1, min_amplitude=0.5)) - 0.32) < 1e-9
