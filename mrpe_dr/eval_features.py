@@ -20,6 +20,12 @@ jitter), run through the extractor, and compared with the ground truth rendered 
 * ``pix_within_10pct``: the fraction of visible pixels within 0.1 diameter (same symmetry rule);
   for PE, surface points at exactly ``+-1`` along the largest bbox axis are ambiguous
   (``gamma(-1) = gamma(1)``) and decode to either end, which counts as an error here;
+* ``coord_err_rel_by_k`` ('pe' models): ``coord_err_rel`` when only the first k = 1..N frequencies
+  are decoded (a finer frequency the network has not learnt moves the unwrapped estimate by up to
+  half its period, so the error can grow with k), and ``coord_err_rel_gated``: decoded with the
+  amplitude gate ``min_amplitude`` (default :data:`GATE_AMPLITUDE`) of
+  :func:`~mrpe_dr.geometry.encoding.decode_positional_encoding`, which skips, per pixel and axis,
+  the frequencies predicted with a small amplitude;
 * ``pe_l1`` (PE models, 'pe' and 'pe_ray'): the masked L1 of ``G_q`` against ``gamma_N(x)`` per frequency
   ``2^0..2^(N-1)``, beside ``pe_l1_zero``, that of predicting 0 (the scale of "nothing learnt");
 * ``iou_visib`` / ``iou_amodal``: IoU of the predicted masks (> 0.5) with the ground truth;
@@ -42,7 +48,10 @@ from pathlib import Path
 import numpy as np
 import torch
 
-__all__ = ["coord_errors", "mask_iou", "evaluate_features", "main"]
+__all__ = ["coord_errors", "mask_iou", "evaluate_features", "main", "GATE_AMPLITUDE"]
+
+GATE_AMPLITUDE = 0.8
+"""Amplitude a PE frequency needs to be decoded for ``coord_err_rel_gated`` (see the docstring)."""
 
 
 def coord_errors(pred: torch.Tensor, gt: torch.Tensor, mask: torch.Tensor,
@@ -99,7 +108,8 @@ def _coords_rgb(c: np.ndarray, mask: np.ndarray) -> np.ndarray:
 
 def evaluate_features(checkpoint, dataset, split: str = "test", scene_ids=None,
                       min_visib: float = 0.1, batch: int = 16, max_items: int = 0,
-                      n_pictures: int = 2, progress: bool = True) -> tuple[dict, np.ndarray | None]:
+                      n_pictures: int = 2, progress: bool = True,
+                      min_amplitude: float = GATE_AMPLITUDE) -> tuple[dict, np.ndarray | None]:
     """The feature report of ``checkpoint`` on ``dataset/split`` (see the module docstring).
 
     Returns ``(report dict, picture (H, W, 3) uint8 or None)``.
@@ -164,6 +174,13 @@ def evaluate_features(checkpoint, dataset, split: str = "test", scene_ids=None,
         s = torch.tensor([float(norm[int(o)][1]) for o in b["obj_id"]])
         to_m = lambda x: x * s[:, None, None, None] + c[:, :, None, None]  # noqa: E731
         err, _ = coord_errors(to_m(pred_n), to_m(gt["coords"]), modal, sym_R[oi], sym_t[oi])
+        extra = {}  # 'pe' only: errors with the first k frequencies, and with the amplitude gate
+        if ecfg.feature == "pe":
+            for k in range(1, N + 1):
+                pk = pred_n if k == N else decode_geometry(G[:, :6 * k], "pe", k)
+                extra[k] = coord_errors(to_m(pk), to_m(gt["coords"]), modal, sym_R[oi], sym_t[oi])[0]
+            pg = decode_geometry(G, "pe", N, min_amplitude)
+            extra["gated"] = coord_errors(to_m(pg), to_m(gt["coords"]), modal, sym_R[oi], sym_t[oi])[0]
         diam = torch.tensor([infos[int(o)]["diameter"] / 1000.0 for o in b["obj_id"]])
         iou_v = mask_iou(ext["mask_visib"], modal)
         iou_a = mask_iou(ext["mask"], gt["mask"])
@@ -182,6 +199,11 @@ def evaluate_features(checkpoint, dataset, split: str = "test", scene_ids=None,
             r = per[o]
             r.setdefault("coord_err_mm", []).append(float(e.median()) * 1000.0)
             r.setdefault("coord_err_rel", []).append(100.0 * float(e.median() / diam[k]))
+            if extra:
+                r.setdefault("coord_err_rel_by_k", []).append(
+                    [100.0 * float(extra[j][k][mk].median() / diam[k]) for j in range(1, N + 1)])
+                r.setdefault("coord_err_rel_gated", []).append(
+                    100.0 * float(extra["gated"][k][mk].median() / diam[k]))
             within = float("nan") if is_rgb else 100.0 * float((e < 0.1 * diam[k]).double().mean())
             r.setdefault("pix_within_10pct", []).append(within)
             r.setdefault("iou_visib", []).append(100.0 * float(iou_v[k]))
@@ -220,6 +242,8 @@ def evaluate_features(checkpoint, dataset, split: str = "test", scene_ids=None,
     keys = ["coord_err_mm", "coord_err_rel", "pix_within_10pct", "iou_visib", "iou_amodal"]
     if is_pe:
         keys += ["pe_l1", "pe_l1_zero"]
+    if ecfg.feature == "pe":
+        keys += ["coord_err_rel_by_k", "coord_err_rel_gated"]
     if is_rgb:
         keys += ["rgb_l1"]
     allv = {}
@@ -229,7 +253,8 @@ def evaluate_features(checkpoint, dataset, split: str = "test", scene_ids=None,
     allv["n"] = sum(per_obj[o]["n"] for o in per_obj)
     report = {"checkpoint": str(checkpoint), "step": int(ck.get("step", -1)), "dataset": str(dataset),
               "split": split, "scene_ids": list(scene_ids) if scene_ids else None,
-              "feature": ecfg.feature, "n_freqs": N, "all": allv, "per_object": per_obj}
+              "feature": ecfg.feature, "n_freqs": N, "min_amplitude": min_amplitude, "all": allv,
+              "per_object": per_obj}
     tiles = [t for o in obj_ids for t in pics[o]]
     picture = contact_sheet(tiles, cols=2) if tiles else None
     return report, picture
@@ -249,6 +274,12 @@ def format_report(rep: dict) -> str:
     if "pe_l1" in rep["all"]:
         lines += ["", "PE L1 per frequency 2^0..: " + " / ".join(f"{x:.3f}" for x in rep["all"]["pe_l1"])
                   + "  (predicting 0: " + " / ".join(f"{x:.3f}" for x in rep["all"]["pe_l1_zero"]) + ")"]
+    if "coord_err_rel_by_k" in rep["all"]:
+        a = rep["all"]
+        lines += ["", "coord err (% d) decoding the first k = 1.. frequencies: "
+                  + " / ".join(f"{x:.1f}" for x in a["coord_err_rel_by_k"])
+                  + f"; amplitude-gated decode (min amplitude {rep.get('min_amplitude', GATE_AMPLITUDE)}): "
+                  f"{a['coord_err_rel_gated']:.1f}"]
     if "rgb_l1" in rep["all"]:
         lines += ["", f"RGB feature (no coordinates): L1 of G_q against 2 colour - 1: {rep['all']['rgb_l1']:.3f}"]
     return "\n".join(lines)
@@ -267,6 +298,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--min-visib", type=float, default=0.1, help="skip less visible instances")
     p.add_argument("--max-items", type=int, default=0, help="sample at most this many instances (0: all)")
     p.add_argument("--batch", type=int, default=16)
+    p.add_argument("--min-amplitude", type=float, default=GATE_AMPLITUDE,
+                   help="amplitude a PE frequency needs in the gated decode (coord_err_rel_gated; "
+                        f"default {GATE_AMPLITUDE})")
     p.add_argument("--out", default=None, help="output folder (default <checkpoint dir>/features_<split>)")
     a = p.parse_args(argv)
     from .checkpoint import CheckpointError
@@ -276,7 +310,7 @@ def main(argv: list[str] | None = None) -> int:
 
     try:
         rep, pic = evaluate_features(a.checkpoint, a.dataset, a.split, a.scene_ids, a.min_visib,
-                                     a.batch, a.max_items)
+                                     a.batch, a.max_items, min_amplitude=a.min_amplitude)
     except (CheckpointError, BopError, FileNotFoundError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

@@ -29,7 +29,9 @@ What :meth:`PoseEstimator.estimate` does (DESIGN.md, method points 1-6):
 
 ``method='pnp'`` is the coordinate-regression baseline the paper argues against: the extractor's
 ``G_q`` is decoded into normalised object coordinates (:func:`mrpe_dr.model.decode_geometry`:
-phase unwrapping for the PE types, the first three channels for the xyz types), de-normalised with the
+phase unwrapping for the PE types, where a frequency predicted with a (sin, cos) amplitude below
+``pnp_min_amplitude`` (eval default 0.8) and the finer ones are skipped; the first three channels for
+the xyz types), de-normalised with the
 object's ``(center, scale)`` (``renderer.norm_params``: bbox centre and half the largest extent of
 the mesh the renderer uses), and the pixels whose predicted modal mask exceeds 0.5 give 2D-3D
 correspondences: 2D = the pixel centre ``(u + 0.5, v + 0.5)`` of the 64x64 crop in the plane of
@@ -178,12 +180,15 @@ class PoseEstimator:
         colors: a :class:`mrpe_dr.render.SurfaceColors` (required by feature 'rgb': adds
             ``color`` to the renders and to the references).
         pnp_reproj_px, pnp_iterations, pnp_min_points: see :func:`solve_pnp`.
+        pnp_min_amplitude: PE features: the amplitude a frequency needs to be decoded for PnP
+            (:func:`mrpe_dr.geometry.encoding.decode_positional_encoding`; 0: every frequency).
     """
 
     def __init__(self, model, refs, renderer, obj_ids: Sequence[int] | None = None,
                  device="cpu", n_iters: int = 4, input_size: int | None = None,
                  crop_scale: float = 1.5, method: str = "mrpe", pnp_reproj_px: float = 1.0,
-                 pnp_iterations: int = 150, pnp_min_points: int = 6, colors=None):
+                 pnp_iterations: int = 150, pnp_min_points: int = 6, colors=None,
+                 pnp_min_amplitude: float = 0.0):
         if method not in ("mrpe", "pnp"):
             raise ValueError(f"method must be 'mrpe' or 'pnp', got {method!r}")
         if n_iters < 0:
@@ -207,6 +212,7 @@ class PoseEstimator:
         self.pnp_reproj_px = float(pnp_reproj_px)
         self.pnp_iterations = int(pnp_iterations)
         self.pnp_min_points = int(pnp_min_points)
+        self.pnp_min_amplitude = float(pnp_min_amplitude)
         self.renderer = renderer
         ref_ids = [int(o) for o in refs.obj_ids.tolist()]
         self.obj_ids = [int(o) for o in (obj_ids if obj_ids is not None else ref_ids)]
@@ -436,7 +442,7 @@ class PoseEstimator:
 
     def coords_from_features(self, G: torch.Tensor) -> torch.Tensor:
         """Normalised object coordinates (B, 3, H, W) from the predicted geometric feature."""
-        return decode_geometry(G, self.feature, self.n_freqs)
+        return decode_geometry(G, self.feature, self.n_freqs, self.pnp_min_amplitude)
 
     def pnp_from_features(self, G, mask_visib, K64, obj_ids: Sequence[int]) -> list:
         """PnP poses of a batch from predicted features: ``G`` (B, C_g, 64, 64), ``mask_visib``

@@ -63,6 +63,9 @@ class EvalConfig:
     """PnP baseline: RANSAC inlier threshold in pixels of the 64x64 crop."""
     pnp_iterations: int = field(default=150, metadata={"min": 1})
     """PnP baseline: RANSAC iterations."""
+    pnp_min_amplitude: float = field(default=0.8, metadata={"min": 0.0, "max": 1.0})
+    """PnP baseline, PE features: decode a frequency only where its (sin, cos) amplitude is at
+    least this (the chain stops at the first weaker one; 0: decode every frequency)."""
     resume: bool = True
     """Model mode: skip the images already in out/progress.jsonl (false: start over)."""
     device: str = "cpu"

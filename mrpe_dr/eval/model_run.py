@@ -76,6 +76,7 @@ def _run_identity(cfg: EvalConfig, boxes: str, split: dict | None = None,
             "refs_sha256": (runs.file_sha256(refs_json) if refs_json is not None
                             and refs_json.is_file() else ""),
             "pnp_reproj_px": cfg.pnp_reproj_px, "pnp_iterations": cfg.pnp_iterations,
+            "pnp_min_amplitude": cfg.pnp_min_amplitude,
             "obj_ids": sorted(int(o) for o in split["obj_ids"]) if split is not None else []}
 
 
@@ -160,7 +161,7 @@ def _run_model(cfg: EvalConfig, split: dict, out: Path, skipped: Counter, notes:
         cfg.checkpoint, cfg.dataset, refs_dir=cfg.refs_dir or None, device=cfg.device,
         obj_ids=split["obj_ids"], variant=cfg.variant, n_iters=cfg.n_iters,
         crop_scale=cfg.crop_scale, method=cfg.method, pnp_reproj_px=cfg.pnp_reproj_px,
-        pnp_iterations=cfg.pnp_iterations)
+        pnp_iterations=cfg.pnp_iterations, pnp_min_amplitude=cfg.pnp_min_amplitude)
     stage_names = (["medoid"] + [iter_stage(k) for k in range(1, cfg.n_iters + 1)]
                    if cfg.method == "mrpe" else [])
     ident = _run_identity(cfg, boxes, split, est.refs_dir)

@@ -5,6 +5,7 @@ baseline, the one-forward-per-image pipeline."""
 from __future__ import annotations
 
 import json
+import math
 from collections import Counter
 from pathlib import Path
 
@@ -12,6 +13,7 @@ import mrpe_dr  # noqa: F401
 
 import numpy as np
 import pytest
+import torch
 
 from eval_testlib import K, N_TARGETS, TEST_LAYOUT, gt_rows, make_checkpoint
 from mrpe_dr import eval as ev
@@ -401,3 +403,24 @@ def test_vsd_inputs_test_depth_and_model_depth_agree_in_mm(tiny_ds):
     assert vis.sum() > 100
     assert 300 < d_model[vis].mean() < 500  # mm: the object is at 0.4 m
     assert np.abs(depth_test[vis] - d_model[vis]).max() < 0.1 + 1e-6  # png quantum: 0.1 mm
+
+
+def test_pnp_decode_skips_weak_frequencies(tiny_ds, tiny_ckpt):
+    """pnp_min_amplitude: a frequency predicted with a small amplitude (random phase, as an
+    unlearnt one) is left out of the PnP baseline's decode; 0 decodes it."""
+    from mrpe_dr.geometry.encoding import decode_positional_encoding_image
+
+    root = tiny_ds["root"]
+    gated = PoseEstimator.from_checkpoint(tiny_ckpt, root, method="pnp", pnp_min_amplitude=0.8)
+    plain = PoseEstimator.from_checkpoint(tiny_ckpt, root, method="pnp")
+    N = gated.n_freqs
+    g = torch.Generator().manual_seed(0)
+    x = torch.rand(2, 3, 8, 8, generator=g) * 1.8 - 0.9
+    G = positional_encoding_image(x, torch.ones(2, 1, 8, 8), N)
+    ph = torch.rand(2, 3, 8, 8, generator=g) * 2 * math.pi
+    k = 6 * (N - 1)
+    G[:, k:k + 3], G[:, k + 3:k + 6] = 0.3 * torch.sin(ph), 0.3 * torch.cos(ph)
+    torch.testing.assert_close(gated.coords_from_features(G),
+                               decode_positional_encoding_image(G[:, :k], N - 1))
+    torch.testing.assert_close(gated.coords_from_features(G), x, atol=1e-5, rtol=0)
+    assert (plain.coords_from_features(G) - x).abs().max() > 0.02

@@ -113,3 +113,39 @@ def test_untrained_checkpoint_end_to_end(tiny_ds, tiny_ckpt, tmp_path, capsys):
     assert ef.main(["--checkpoint", str(tiny_ckpt), "--dataset", tiny_ds["root"],
                     "--scene-ids", "7", "--out", str(out)]) == 2
     assert "no instance in scenes [7]" in capsys.readouterr().err
+
+
+class _NoisyFinest(_CoordsFromImage):
+    """Knows the coarse frequencies; the finest one is a random phase at amplitude 0.2 (what an
+    unlearnt frequency looks like)."""
+
+    def forward(self, image, obj_index):
+        out = super().forward(image, obj_index)
+        G = out["G"].clone()
+        g = torch.Generator().manual_seed(0)
+        ph = torch.rand(G.shape[0], 3, 64, 64, generator=g) * 2 * math.pi
+        k = self.n_freqs - 1
+        G[:, 6 * k:6 * k + 3], G[:, 6 * k + 3:6 * k + 6] = 0.2 * torch.sin(ph), 0.2 * torch.cos(ph)
+        out["G"] = G
+        return out
+
+
+def test_decode_by_k_and_gate_see_an_unlearnt_frequency(tiny_ds, tiny_ckpt, monkeypatch):
+    real = ckpt_mod.build_model
+
+    def patched(ck, device="cpu"):
+        model = real(ck, device)
+        model.extractor = _NoisyFinest(model.cfg.extractor.n_freqs)
+        return model
+
+    monkeypatch.setattr(ckpt_mod, "build_model", patched)
+    rep, _ = ef.evaluate_features(tiny_ckpt, tiny_ds["root"], progress=False, n_pictures=0)
+    a = rep["all"]
+    by_k = a["coord_err_rel_by_k"]
+    assert len(by_k) == 3 and by_k[-1] == pytest.approx(a["coord_err_rel"], abs=1e-3)
+    # the random finest phase costs several % d; the first two frequencies are exact (~1 mm)
+    assert by_k[2] > by_k[1] + 2.0, by_k
+    assert by_k[1] < 3.0, by_k
+    # the gate (amplitude 0.2 < 0.5) drops the finest frequency: as good as k = 2
+    assert a["coord_err_rel_gated"] == pytest.approx(by_k[1], abs=0.05)
+    assert "amplitude-gated decode" in ef.format_report(rep)
