@@ -41,6 +41,9 @@ statistics) and ReLU. ``alpha, beta`` of every layer come from the object class:
 one linear layer per AdaIN layer to (alpha - 1, beta) (alpha = 1 + output, so the class code
 modulates around plain instance norm). ``adain=False`` (ablation "w/o AdaIN") replaces every AdaIN
 by a class-agnostic ``InstanceNorm2d(affine=True)``; ``obj_index`` is then ignored.
+``class_head=True`` (ours, off by default) gives every class its own final 1x1 layer
+(:class:`ClassOutput`), as GDR-Net / CDPN do for multi-object coordinate regression: AdaIN can
+only scale and shift the last layer's channels per class, a class's own output layer can mix them.
 
 Skip connections (our choice, the paper is silent): with ``skips=True`` the deepest encoder feature
 whose resolution is 32x32 (resp. 64x64), if there is one, is added to the decoder after the first
@@ -74,7 +77,7 @@ import torch.nn.functional as F
 from .precision import compute_scope
 
 __all__ = [
-    "ExtractorConfig", "FeatureExtractor", "AdaIN", "adain", "ResNetEncoder", "ConvNeXtEncoder",
+    "ExtractorConfig", "FeatureExtractor", "ClassOutput", "AdaIN", "adain", "ResNetEncoder", "ConvNeXtEncoder",
     "build_encoder", "load_pretrained_encoder", "convert_convnext_official", "FEATURE_SIZE",
     "FEATURE_TYPES", "geo_channels",
 ]
@@ -133,6 +136,9 @@ class ExtractorConfig:
     """Width of the class-embedding FC subnetwork that produces the AdaIN alpha, beta."""
     skips: bool = True
     """Add encoder features at 32x32 and 64x64 into the decoder (1x1 conv); our addition."""
+    class_head: bool = False
+    """One final 1x1 output layer per object class (GDR-Net/CDPN style) instead of one shared by
+    all; False: the shared layer (the paper). Same FLOPs; n_objects x the layer's parameters."""
     pretrained_path: str | None = None
     """Local ImageNet state dict for the encoder (torchvision names or official ConvNeXt)."""
 
@@ -489,6 +495,26 @@ class _DecoderConv(nn.Module):
         return F.relu(x)
 
 
+class ClassOutput(nn.Module):
+    """A 1x1 conv with its own weights per object class: ``(B,C,H,W), (B,) long -> (B,O,H,W)``.
+
+    ``out[b] = W[obj[b]] @ x[b] + bias[obj[b]]`` per pixel: each class gets the output layer a
+    shared ``nn.Conv2d(C, O, 1)`` would be, initialised like one (uniform in +-1/sqrt(C)), at the
+    cost of one batched matrix product (the FLOPs of the shared layer).
+    """
+
+    def __init__(self, n_classes: int, cin: int, cout: int):
+        super().__init__()
+        bound = 1.0 / cin ** 0.5
+        self.weight = nn.Parameter(torch.empty(n_classes, cout, cin).uniform_(-bound, bound))
+        self.bias = nn.Parameter(torch.empty(n_classes, cout).uniform_(-bound, bound))
+
+    def forward(self, x: torch.Tensor, obj_index: torch.Tensor) -> torch.Tensor:
+        b, c, h, w = x.shape
+        y = torch.bmm(self.weight[obj_index].to(x.dtype), x.reshape(b, c, h * w))
+        return (y + self.bias[obj_index].to(x.dtype)[:, :, None]).reshape(b, -1, h, w)
+
+
 class FeatureExtractor(nn.Module):
     """MRPE feature extractor; see the module docstring.
 
@@ -526,7 +552,10 @@ class FeatureExtractor(nn.Module):
         cin = [chans[self._top], dec[0], dec[1], dec[2], dec[3], dec[4]]
         self.dec = nn.ModuleList(_DecoderConv(ci, co, cfg.adain) for ci, co in zip(cin, dec))
         g = cfg.geo_channels
-        self.out = nn.Conv2d(dec[5], 2 * g + 2, 1)
+        if cfg.class_head:
+            self.out = ClassOutput(cfg.n_objects, dec[5], 2 * g + 2)
+        else:
+            self.out = nn.Conv2d(dec[5], 2 * g + 2, 1)
         self.embedding = ClassEmbedding(cfg.n_objects, cfg.embed_dim, list(dec)) if cfg.adain else None
 
     def _encoder_strides(self) -> list[int]:
@@ -564,7 +593,7 @@ class FeatureExtractor(nn.Module):
         y = F.interpolate(y, scale_factor=2, mode="bilinear", align_corners=False)
         y = self._level(y, feats, 64, 4, ab)
         y = self.dec[5](y, ab[5])
-        o = self.out(y)
+        o = self.out(y, obj_index) if self.cfg.class_head else self.out(y)
         g = cfg.geo_channels
         return {
             "G": torch.tanh(o[:, :g]),

@@ -182,3 +182,45 @@ def test_config_validation_through_loader():
         from_dict(MRPEConfig, {"extractor": {"feature": "depth"}})
     with pytest.raises(ConfigError, match="unknown key"):
         from_dict(MRPEConfig, {"extractor": {"widht": 3}})
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_class_output_is_a_conv_per_class(dtype):
+    """ClassOutput == nn.functional.conv2d with the sample's class weights; gradients reach only
+    the classes in the batch."""
+    from mrpe_dr.model.extractor import ClassOutput
+
+    torch.manual_seed(0)
+    head = ClassOutput(4, 5, 3).to(dtype)
+    x = torch.randn(3, 5, 6, 7, dtype=dtype)
+    obj = torch.tensor([2, 0, 2])
+    y = head(x, obj)
+    assert y.shape == (3, 3, 6, 7)
+    for b in range(3):
+        ref = F.conv2d(x[b:b + 1], head.weight[obj[b]][:, :, None, None], head.bias[obj[b]])
+        torch.testing.assert_close(y[b:b + 1], ref)
+    y.sum().backward()
+    g = head.weight.grad.abs().sum(dim=(1, 2))
+    assert g[0] > 0 and g[2] > 0 and g[1] == 0 and g[3] == 0
+    # channels_last input gives the same result
+    torch.testing.assert_close(head(x.contiguous(memory_format=torch.channels_last), obj), y)
+    if dtype == torch.float64:
+        assert torch.autograd.gradcheck(lambda a: head(a, obj), (x[:, :, :2, :2].clone().requires_grad_(),))
+
+
+def test_class_head_extractor():
+    """class_head=True: same output shapes; the output layer differs per class even where AdaIN
+    gives two classes the same modulation (the embedding zeroed)."""
+    torch.manual_seed(0)
+    small = dict(n_objects=3, widths=(8, 8, 16, 16), decoder_widths=(8,) * 6, class_head=True)
+    m = FeatureExtractor(ExtractorConfig(**small)).eval()
+    _check_outputs(m(torch.rand(2, 3, 128, 128), torch.tensor([0, 2])), 2, 30)
+    for p in m.embedding.parameters():
+        p.data.zero_()
+    img = torch.rand(1, 3, 128, 128).expand(2, 3, 128, 128)
+    with torch.no_grad():
+        out = m(img, torch.tensor([0, 1]))
+    assert (out["G"][0] - out["G"][1]).abs().max() > 1e-3
+    shared = FeatureExtractor(ExtractorConfig(**{**small, "class_head": False}))
+    n_out = lambda mod: sum(p.numel() for p in mod.out.parameters())  # noqa: E731
+    assert n_out(m) == 3 * n_out(shared)
