@@ -64,6 +64,9 @@ def _run_identity(cfg: EvalConfig, boxes: str, split: dict | None = None,
     scenes = sorted({s for s, _ in split["images"]}) if split is not None else None
     refs = refs_dir or cfg.refs_dir
     refs_json = Path(refs) / "refs.json" if refs else None
+    # the PnP decode's gate changes PnP estimates only: MRPE identities stay as they were (so
+    # MRPE runs written before the key existed still resume)
+    pnp_only = {"pnp_min_amplitude": cfg.pnp_min_amplitude} if cfg.method == "pnp" else {}
     return {"command": "eval", "mode": "model", "checkpoint": os.path.abspath(cfg.checkpoint),
             "checkpoint_sha256": runs.file_sha256(cfg.checkpoint),
             "method": cfg.method, "dataset": os.path.abspath(cfg.dataset), "split": cfg.split,
@@ -76,7 +79,7 @@ def _run_identity(cfg: EvalConfig, boxes: str, split: dict | None = None,
             "refs_sha256": (runs.file_sha256(refs_json) if refs_json is not None
                             and refs_json.is_file() else ""),
             "pnp_reproj_px": cfg.pnp_reproj_px, "pnp_iterations": cfg.pnp_iterations,
-            "pnp_min_amplitude": cfg.pnp_min_amplitude,
+            **pnp_only,
             "obj_ids": sorted(int(o) for o in split["obj_ids"]) if split is not None else []}
 
 

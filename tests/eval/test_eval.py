@@ -424,3 +424,22 @@ def test_pnp_decode_skips_weak_frequencies(tiny_ds, tiny_ckpt):
                                decode_positional_encoding_image(G[:, :k], N - 1))
     torch.testing.assert_close(gated.coords_from_features(G), x, atol=1e-5, rtol=0)
     assert (plain.coords_from_features(G) - x).abs().max() > 0.02
+
+
+def test_pnp_gate_is_part_of_the_pnp_run_identity_only(tiny_ds, tiny_ckpt, tmp_path, capsys):
+    """A PnP run resumed with another pnp_min_amplitude is refused (its estimates would differ);
+    an MRPE run's identity has no such key, so MRPE runs written before it existed resume."""
+    import json as _json
+
+    root = tiny_ds["root"]
+    out = tmp_path / "pnp"
+    args = ("--dataset", root, "--checkpoint", tiny_ckpt, "--out", out, "method=pnp", "vsd=false",
+            "n_overlays=0", "scene_ids=[1]")
+    assert run_main(*args) == 0
+    assert _json.loads((out / "run.json").read_text())["pnp_min_amplitude"] == 0.8
+    assert run_main(*args, "pnp_min_amplitude=0.0") != 0
+    assert "pnp_min_amplitude" in capsys.readouterr().err
+    out2 = tmp_path / "mrpe"
+    assert run_main("--dataset", root, "--checkpoint", tiny_ckpt, "--out", out2, "n_iters=1",
+                    "vsd=false", "n_overlays=0", "scene_ids=[1]") == 0
+    assert "pnp_min_amplitude" not in _json.loads((out2 / "run.json").read_text())
