@@ -75,15 +75,20 @@ class _CoordsFromImage(torch.nn.Module):
         return {"G": G, "E": torch.zeros_like(G), "mask_visib": m, "mask": m}
 
 
-def test_perfect_features_score_millimetres(tiny_ds, tiny_ckpt, monkeypatch):
+def _use_extractor(monkeypatch, cls) -> None:
+    """Make every checkpoint load with the 'extractor' ``cls(n_freqs)``."""
     real = ckpt_mod.build_model
 
     def patched(ck, device="cpu"):
         model = real(ck, device)
-        model.extractor = _CoordsFromImage(model.cfg.extractor.n_freqs)
+        model.extractor = cls(model.cfg.extractor.n_freqs)
         return model
 
     monkeypatch.setattr(ckpt_mod, "build_model", patched)
+
+
+def test_perfect_features_score_millimetres(tiny_ds, tiny_ckpt, monkeypatch):
+    _use_extractor(monkeypatch, _CoordsFromImage)
     rep, pic = ef.evaluate_features(tiny_ckpt, tiny_ds["root"], progress=False)
     assert set(rep["per_object"]) == {"1", "2"}
     for o, r in rep["per_object"].items():
@@ -131,14 +136,7 @@ class _NoisyFinest(_CoordsFromImage):
 
 
 def test_decode_by_k_and_gate_see_an_unlearnt_frequency(tiny_ds, tiny_ckpt, monkeypatch):
-    real = ckpt_mod.build_model
-
-    def patched(ck, device="cpu"):
-        model = real(ck, device)
-        model.extractor = _NoisyFinest(model.cfg.extractor.n_freqs)
-        return model
-
-    monkeypatch.setattr(ckpt_mod, "build_model", patched)
+    _use_extractor(monkeypatch, _NoisyFinest)
     rep, _ = ef.evaluate_features(tiny_ckpt, tiny_ds["root"], progress=False, n_pictures=0)
     a = rep["all"]
     by_k = a["coord_err_rel_by_k"]
