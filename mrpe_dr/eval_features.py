@@ -23,7 +23,8 @@ jitter), run through the extractor, and compared with the ground truth rendered 
 * ``coord_err_rel_by_k`` ('pe' models): ``coord_err_rel`` when only the first k = 1..N frequencies
   are decoded (a finer frequency the network has not learnt moves the unwrapped estimate by up to
   half its period, so the error can grow with k), and ``coord_err_rel_gated``: decoded with the
-  amplitude gate ``min_amplitude`` (default :data:`GATE_AMPLITUDE`) of
+  amplitude gate ``min_amplitude`` (default
+  :data:`~mrpe_dr.geometry.encoding.GATE_AMPLITUDE`) of
   :func:`~mrpe_dr.geometry.encoding.decode_positional_encoding`, which skips, per pixel and axis,
   the frequencies predicted with a small amplitude;
 * ``pe_l1`` (PE models, 'pe' and 'pe_ray'): the masked L1 of ``G_q`` against ``gamma_N(x)`` per frequency
@@ -48,10 +49,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
-__all__ = ["coord_errors", "mask_iou", "evaluate_features", "main", "GATE_AMPLITUDE"]
+from .geometry.encoding import GATE_AMPLITUDE
 
-GATE_AMPLITUDE = 0.8
-"""Amplitude a PE frequency needs to be decoded for ``coord_err_rel_gated`` (see the docstring)."""
+__all__ = ["coord_errors", "mask_iou", "evaluate_features", "main"]
 
 
 def coord_errors(pred: torch.Tensor, gt: torch.Tensor, mask: torch.Tensor,
@@ -173,14 +173,15 @@ def evaluate_features(checkpoint, dataset, split: str = "test", scene_ids=None,
         c = torch.stack([torch.as_tensor(norm[int(o)][0]) for o in b["obj_id"]]).float()
         s = torch.tensor([float(norm[int(o)][1]) for o in b["obj_id"]])
         to_m = lambda x: x * s[:, None, None, None] + c[:, :, None, None]  # noqa: E731
-        err, _ = coord_errors(to_m(pred_n), to_m(gt["coords"]), modal, sym_R[oi], sym_t[oi])
+        gt_m = to_m(gt["coords"])
+        errors = lambda p: coord_errors(to_m(p), gt_m, modal, sym_R[oi], sym_t[oi])[0]  # noqa: E731
+        err = errors(pred_n)
         extra = {}  # 'pe' only: errors with the first k frequencies, and with the amplitude gate
         if ecfg.feature == "pe":
-            for k in range(1, N + 1):
-                pk = pred_n if k == N else decode_geometry(G[:, :6 * k], "pe", k)
-                extra[k] = coord_errors(to_m(pk), to_m(gt["coords"]), modal, sym_R[oi], sym_t[oi])[0]
-            pg = decode_geometry(G, "pe", N, min_amplitude)
-            extra["gated"] = coord_errors(to_m(pg), to_m(gt["coords"]), modal, sym_R[oi], sym_t[oi])[0]
+            for k in range(1, N):
+                extra[k] = errors(decode_geometry(G[:, :6 * k], "pe", k))
+            extra[N] = err
+            extra["gated"] = errors(decode_geometry(G, "pe", N, min_amplitude))
         diam = torch.tensor([infos[int(o)]["diameter"] / 1000.0 for o in b["obj_id"]])
         iou_v = mask_iou(ext["mask_visib"], modal)
         iou_a = mask_iou(ext["mask"], gt["mask"])

@@ -60,7 +60,7 @@ import numpy as np
 import torch
 
 from .geometry.camera import crop_box_from_bbox, crop_image, crop_intrinsics
-from .geometry.encoding import normalization_params
+from .geometry.encoding import GATE_AMPLITUDE, normalization_params
 from .model.mrpe import decode_geometry
 
 __all__ = ["PoseEstimator", "solve_pnp", "FEATURE_SIZE", "STAGE_CROP", "STAGE_MULTI",
@@ -181,14 +181,15 @@ class PoseEstimator:
             ``color`` to the renders and to the references).
         pnp_reproj_px, pnp_iterations, pnp_min_points: see :func:`solve_pnp`.
         pnp_min_amplitude: PE features: the amplitude a frequency needs to be decoded for PnP
-            (:func:`mrpe_dr.geometry.encoding.decode_positional_encoding`; 0: every frequency).
+            (:func:`mrpe_dr.geometry.encoding.decode_positional_encoding`; default
+            :data:`~mrpe_dr.geometry.encoding.GATE_AMPLITUDE`, as eval's; 0: every frequency).
     """
 
     def __init__(self, model, refs, renderer, obj_ids: Sequence[int] | None = None,
                  device="cpu", n_iters: int = 4, input_size: int | None = None,
                  crop_scale: float = 1.5, method: str = "mrpe", pnp_reproj_px: float = 1.0,
                  pnp_iterations: int = 150, pnp_min_points: int = 6, colors=None,
-                 pnp_min_amplitude: float = 0.0):
+                 pnp_min_amplitude: float = GATE_AMPLITUDE):
         if method not in ("mrpe", "pnp"):
             raise ValueError(f"method must be 'mrpe' or 'pnp', got {method!r}")
         if n_iters < 0:

@@ -6,6 +6,8 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Literal
 
+from ..geometry.encoding import GATE_AMPLITUDE
+
 MM = 1000.0
 METRIC_KEYS = ("add_s_0.02d", "add_s_0.05d", "add_s_0.1d", "add_s_auc", "ar_vsd", "ar_mssd",
                "ar_mspd", "ar", "num_targets", "num_estimates")
@@ -63,7 +65,7 @@ class EvalConfig:
     """PnP baseline: RANSAC inlier threshold in pixels of the 64x64 crop."""
     pnp_iterations: int = field(default=150, metadata={"min": 1})
     """PnP baseline: RANSAC iterations."""
-    pnp_min_amplitude: float = field(default=0.8, metadata={"min": 0.0, "max": 1.0})
+    pnp_min_amplitude: float = field(default=GATE_AMPLITUDE, metadata={"min": 0.0, "max": 1.0})
     """PnP baseline, PE features: decode a frequency only where its (sin, cos) amplitude is at
     least this (the chain stops at the first weaker one; 0: decode every frequency)."""
     resume: bool = True

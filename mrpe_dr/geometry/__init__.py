@@ -18,7 +18,7 @@ the plain CosyPose update), :mod:`.voting` (medoids), :mod:`.grid` (DProST grid 
 from .camera import (backproject, crop_affine_cv2, crop_box_from_bbox, crop_image, crop_intrinsics,
                      focal_mean, object_ray_directions, project_camera_points, project_points,
                      transform_points)
-from .encoding import (decode_positional_encoding, decode_positional_encoding_image,
+from .encoding import (GATE_AMPLITUDE, decode_positional_encoding, decode_positional_encoding_image,
                        normalization_params, normalize_coords, pe_channels, positional_encoding,
                        positional_encoding_image)
 from .grid import grid_loss, grid_pixels, grid_points_camera
@@ -41,7 +41,7 @@ __all__ = [
     "crop_box_from_bbox", "crop_intrinsics", "crop_affine_cv2", "crop_image", "focal_mean",
     # encoding
     "normalization_params", "normalize_coords", "positional_encoding", "positional_encoding_image",
-    "pe_channels", "decode_positional_encoding", "decode_positional_encoding_image",
+    "pe_channels", "decode_positional_encoding", "decode_positional_encoding_image", "GATE_AMPLITUDE",
     # updates
     "untangled_update", "untangled_update_target", "plain_update", "plain_update_target",
     # voting

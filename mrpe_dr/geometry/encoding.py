@@ -24,7 +24,13 @@ import torch
 
 __all__ = ["normalization_params", "normalize_coords", "positional_encoding",
            "positional_encoding_image", "pe_channels", "decode_positional_encoding",
-           "decode_positional_encoding_image"]
+           "decode_positional_encoding_image", "GATE_AMPLITUDE"]
+
+GATE_AMPLITUDE = 0.8
+"""The ``min_amplitude`` to decode a *network's* PE prediction with (the PnP baseline's and
+``eval_features``' gated default): within 0.2 % d of the best number of decoded frequencies on
+the bench-lm and bench-one checkpoints (docs/results.md, 2026-12-18). Exact encodings decode
+alike with any value <= 1."""
 
 
 def pe_channels(n_freqs: int = 5, dim: int = 3) -> int:

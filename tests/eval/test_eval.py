@@ -412,7 +412,8 @@ def test_pnp_decode_skips_weak_frequencies(tiny_ds, tiny_ckpt):
 
     root = tiny_ds["root"]
     gated = PoseEstimator.from_checkpoint(tiny_ckpt, root, method="pnp", pnp_min_amplitude=0.8)
-    plain = PoseEstimator.from_checkpoint(tiny_ckpt, root, method="pnp")
+    plain = PoseEstimator.from_checkpoint(tiny_ckpt, root, method="pnp", pnp_min_amplitude=0.0)
+    assert PoseEstimator.from_checkpoint(tiny_ckpt, root, method="pnp").pnp_min_amplitude == 0.8
     N = gated.n_freqs
     g = torch.Generator().manual_seed(0)
     x = torch.rand(2, 3, 8, 8, generator=g) * 1.8 - 0.9
