@@ -12,10 +12,10 @@ compiled step (the compile time) and the ratio eager / compiled (> 1: compiling 
 from __future__ import annotations
 
 import argparse
-import sys
-from pathlib import Path
 import statistics
+import sys
 import time
+from pathlib import Path
 
 import torch
 
