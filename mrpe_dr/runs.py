@@ -205,15 +205,23 @@ def claim_folder(folder, command: str, error=RunError) -> None:
                     f"them (config.yaml, ...): choose another output folder")
 
 
-def check_identity(folder, ident: dict, fresh_hint: str, error=RunError) -> bool:
+def check_identity(folder, ident: dict, fresh_hint: str, error=RunError,
+                   added_defaults: dict | None = None) -> bool:
     """Compare ``ident`` with the ``run.json`` of ``folder``: True when it matches (resume),
     False when there is none; a mismatch raises ``error`` naming the keys that differ and
-    ``fresh_hint`` (how to start fresh)."""
+    ``fresh_hint`` (how to start fresh).
+
+    ``added_defaults``: nested like ``ident``, the value each key has by default. A key that the
+    old ``run.json`` lacks matches when its new value is that default: an option added to the
+    code after the run started, left at its default (which keeps the old behaviour), does not
+    change the run."""
     old = read_identity(folder)
     if old is None:
         return False
     new, old = _flatten(json.loads(json.dumps(ident))), _flatten(old)
-    diff = [k for k in sorted(set(new) | set(old)) if old.get(k) != new.get(k)]
+    dflt = _flatten(json.loads(json.dumps(added_defaults))) if added_defaults else {}
+    diff = [k for k in sorted(set(new) | set(old)) if old.get(k) != new.get(k)
+            and not (k not in old and k in dflt and new.get(k) == dflt[k])]
     if diff:
         k = diff[0]
         more = f" (and {len(diff) - 1} more: {', '.join(diff[1:4])})" if len(diff) > 1 else ""

@@ -139,3 +139,26 @@ def test_train_resume_with_other_settings_or_a_second_trainer_is_refused(tiny_ds
     tr = Trainer(_train_cfg(tiny_ds["root"], tiny_refs, ev, "optim.steps=1"))
     with pytest.raises(ConfigError, match="eval run"):
         tr.run()
+
+
+def test_train_run_from_before_a_new_option_resumes_at_its_default(tiny_ds, tiny_refs, tmp_path):
+    """A run.json written before an option existed (the key is missing) resumes while the option
+    is at its default (the old behaviour) and is refused when it is set otherwise."""
+    from mrpe_dr.config import ConfigError
+    from mrpe_dr.train import Trainer
+
+    out = tmp_path / "train"
+    Trainer(_train_cfg(tiny_ds["root"], tiny_refs, out, "optim.steps=1")).run()
+    ident = json.loads((out / "run.json").read_text())
+    del ident["config"]["loss"]["sym_canonical"]
+    del ident["config"]["model"]["extractor"]["class_head"]
+    (out / "run.json").write_text(json.dumps(ident))
+    before = (out / "last.pt").read_bytes()
+    tr = Trainer(_train_cfg(tiny_ds["root"], tiny_refs, out, "optim.steps=2",
+                            "loss.sym_canonical=true"))
+    with pytest.raises(ConfigError, match=r"sym_canonical is None there, True now"):
+        tr.run()
+    assert (out / "last.pt").read_bytes() == before
+    tr = Trainer(_train_cfg(tiny_ds["root"], tiny_refs, out, "optim.steps=2"))
+    tr.run()
+    assert tr.step == 2
