@@ -51,6 +51,7 @@ from .config import ConfigError, add_config_args, load_config, save_resolved, to
 from .data import bop
 from .data.augment import occlusion_paste
 from .data.dataset import QueryCropDataset, collate
+from .geometry import canonical_symmetric_pose
 from .model import MRPE, MRPEConfig
 from .model.losses import LossConfig, MRPELoss
 
@@ -420,7 +421,11 @@ class Trainer:
     def train_step(self, batch: dict) -> dict:
         cfg, dev = self.cfg, self.device
         b = {k: v.to(dev) for k, v in batch.items()}
-        gt = self.render(b["obj_id"], b["R"], b["t"], b["K"], 64, 64)
+        oi = b["obj_index"]
+        R_g, t_g = b["R"], b["t"]
+        if cfg.loss.sym_canonical:  # the feature target at the canonical symmetric pose
+            R_g, t_g, _ = canonical_symmetric_pose(R_g, t_g, self.sym_R.to(dev)[oi], self.sym_t.to(dev)[oi])
+        gt = self.render(b["obj_id"], R_g, t_g, b["K"], 64, 64)
         modal = b["mask_visib"] * gt["mask"]
         image = b["image"]
         if cfg.aug.occlusion:
@@ -428,8 +433,7 @@ class Trainer:
             image, modal, _ = occlusion_paste(image.cpu(), b["mask_visib_in"].cpu(), modal.cpu(), g,
                                               prob=cfg.aug.occlusion_prob)
             image, modal = image.to(dev), modal.to(dev)
-        oi = b["obj_index"]
-        target = {"G": self.model.encode(gt["coords"], gt["mask"], b["R"], b["K"], gt.get("color")), "mask_visib": modal,
+        target = {"G": self.model.encode(gt["coords"], gt["mask"], R_g, b["K"], gt.get("color")), "mask_visib": modal,
                   "mask": gt["mask"], "R": b["R"], "t": b["t"], "K": b["K"],
                   "diameter": self.diameters.to(dev)[oi]}
         gw = self.feature_weights()
@@ -545,7 +549,8 @@ class Trainer:
                      f"replaces {ck_path})")
             if resuming:
                 try:
-                    runs.check_identity(self.out, ident, fresh, error=ConfigError)
+                    runs.check_identity(self.out, ident, fresh, error=ConfigError,
+                                        added_defaults={"config": to_dict(TrainConfig())})
                 except runs.RunError as e:
                     raise ConfigError(str(e)) from None
             runs.write_identity(self.out, ident)

@@ -10,7 +10,7 @@ Conventions shared by every submodule (details in each module's docstring):
 * Allocentric rotation ``R_allo = R_ray(t)^T R_ego`` with ``R_ray(t)`` the minimal rotation taking
   ``(0, 0, 1)`` onto ``t / |t|``.
 
-Modules: :mod:`.rotations`, :mod:`.camera`, :mod:`.encoding`, :mod:`.updates` (Algorithm 1 and
+Modules: :mod:`.rotations`, :mod:`.symmetry`, :mod:`.camera`, :mod:`.encoding`, :mod:`.updates` (Algorithm 1 and
 the plain CosyPose update), :mod:`.voting` (medoids), :mod:`.grid` (DProST grid loss).
 ``mitsuba_camera`` (OpenCV -> Mitsuba sensor) is not imported here: it needs Mitsuba.
 """
@@ -26,6 +26,7 @@ from .rotations import (IDENTITY_6D, allocentric_to_egocentric, axis_angle_to_ma
                         egocentric_to_allocentric, geodesic_distance, geodesic_distance_safe,
                         matrix_to_axis_angle, matrix_to_rotation_6d, random_rotations, ray_rotation,
                         rotation_6d_to_matrix)
+from .symmetry import canonical_symmetric_pose, symmetric_poses
 from .updates import plain_update, plain_update_target, untangled_update, untangled_update_target
 from .voting import (medoid_pose, medoid_rotation, medoid_rotation_index, medoid_translation,
                      medoid_translation_index, rotation_medoid_scores, translation_medoid_scores)
@@ -35,6 +36,8 @@ __all__ = [
     "IDENTITY_6D", "rotation_6d_to_matrix", "matrix_to_rotation_6d", "geodesic_distance",
     "geodesic_distance_safe", "axis_angle_to_matrix", "matrix_to_axis_angle", "random_rotations",
     "ray_rotation", "egocentric_to_allocentric", "allocentric_to_egocentric",
+    # symmetry
+    "symmetric_poses", "canonical_symmetric_pose",
     # camera
     "transform_points", "project_camera_points", "project_points", "backproject",
     "object_ray_directions",

@@ -54,6 +54,11 @@ class LossConfig:
     pe_freq_weights: tuple[float, ...] | None = None
     """Feature 'pe': weight of each frequency 2^0..2^(N-1) in L_G and L_E (N values); None: all 1
     (the paper)."""
+    sym_canonical: bool = False
+    """Symmetric objects: supervise L_G with the coordinates rendered at the canonical member of
+    the ground-truth pose's symmetry class (the one closest to the camera axes,
+    :func:`mrpe_dr.geometry.canonical_symmetric_pose`), a function of the image; False: at the
+    ground-truth pose itself (the paper, which leaves the ambiguity to E_q)."""
     pe_curriculum: float = 0.0
     """Feature 'pe': coarse-to-fine curriculum, the share of training over which the frequencies
     2^1..2^(N-1) are ramped in one after the other (2^0 from the start; see

@@ -198,3 +198,30 @@ def test_input_validation(renderer):
         renderer.render([1], 2 * torch.tensor(R)[None], torch.tensor(t)[None], torch.tensor(K), H, W)
     with pytest.raises(ValueError, match="disagree"):
         renderer.render([1, 1], torch.tensor(R)[None], torch.tensor(t)[None], torch.tensor(K), H, W)
+
+
+def test_canonical_symmetric_pose_renders_the_same_mask_and_symmetric_coordinates(renderer):
+    """The box (id 7, centre c off the origin) is symmetric under 180 deg about z through c:
+    x -> R_s x + t_s, R_s = diag(-1, -1, 1), t_s = c - R_s c. Its canonical symmetric pose
+    renders the same silhouette, and at each pixel the normalized coordinates R_s^T x_n of the
+    raw pose's x_n (the symmetric point; c - R_s c = t_s makes the offset vanish)."""
+    from mrpe_dr.geometry import canonical_symmetric_pose
+
+    c = np.array([0.01, -0.005, 0.002])
+    R_s = np.diag([-1.0, -1.0, 1.0])
+    sym_R = torch.tensor(np.stack([np.eye(3), R_s]))
+    sym_t = torch.tensor(np.stack([np.zeros(3), c - R_s @ c]))
+    K, R, t = CAMERAS[1]
+    R, t = torch.tensor(R), torch.tensor(t, dtype=torch.float64)
+    for R0 in (R, R @ sym_R[1]):  # one of the two members is not its own canonical pose
+        R_c, t_c, idx = canonical_symmetric_pose(R0, t, sym_R, sym_t)
+        raw = _render_one(renderer, 7, K, R0.numpy(), t.numpy())
+        can = _render_one(renderer, 7, K, R_c.numpy(), t_c.numpy())
+        m_raw, m_can = raw["mask"][0] > 0.5, can["mask"][0] > 0.5
+        assert int(m_raw.sum()) > 500
+        assert float((m_raw != m_can).float().mean()) < 0.002
+        both = m_raw & m_can
+        Rs = sym_R[int(idx)].float()
+        expected = Rs.T @ raw["coords"][:, both]
+        torch.testing.assert_close(can["coords"][:, both], expected, atol=2e-4, rtol=0)
+    assert canonical_symmetric_pose(R, t, sym_R, sym_t)[2] != canonical_symmetric_pose(R @ sym_R[1], t, sym_R, sym_t)[2]

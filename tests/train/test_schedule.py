@@ -95,3 +95,36 @@ def test_pe_curriculum_weights_follow_the_progress(train_ds, train_refs, tmp_pat
     assert tr.feature_weights().tolist() == [1.0] * 18
     plain = _trainer(train_ds, train_refs, tmp_path / "p", ["optim.steps=10"])
     assert plain.feature_weights() is None
+
+
+def test_sym_canonical_renders_the_feature_target_at_the_canonical_pose(train_ds, train_refs, tmp_path):
+    """loss.sym_canonical: the ground-truth features of the symmetric object (2, a continuous
+    symmetry about z) are rendered at the member of its symmetry class closest to the identity, those
+    of the asymmetric one at its pose; off, at the ground-truth pose."""
+    from mrpe_dr.geometry import canonical_symmetric_pose
+
+    for on in (False, True):
+        tr = _trainer(train_ds, train_refs, tmp_path / f"s{on}", [
+            "optim.steps=4", "optim.batch_size=4", "optim.warmup_steps=0", "log_every=1",
+            "ckpt_every=100", f"loss.sym_canonical={str(on).lower()}"])
+        seen = []
+        render = tr.render
+
+        def spy(obj_ids, R, t, K, h, w):
+            seen.append((obj_ids.clone(), R.clone(), t.clone()))
+            return render(obj_ids, R, t, K, h, w)
+
+        tr.render = spy
+        it = iter(tr.loader(0))
+        batch = next(it)
+        while len(set(batch["obj_id"].tolist())) < 2:
+            batch = next(it)
+        tr.train_step(batch)
+        ids, R, t = seen[0]  # the first render is the feature target's
+        assert torch.equal(ids, batch["obj_id"])
+        oi = batch["obj_index"]
+        R_c, t_c, idx = canonical_symmetric_pose(batch["R"], batch["t"], tr.sym_R[oi], tr.sym_t[oi])
+        asym = batch["obj_id"] != 2
+        assert bool((idx[asym] == 0).all()) and bool((idx[~asym] != 0).all())
+        torch.testing.assert_close(R, R_c if on else batch["R"])
+        torch.testing.assert_close(t, t_c if on else batch["t"])
