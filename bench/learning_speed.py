@@ -180,6 +180,10 @@ def main(argv=None) -> int:
     asym = [o for o in asymmetric_ids(infos) if o in trainer.obj_ids]
     sym = [o for o in trainer.obj_ids if o not in asym]
 
+    # a model of some of the dataset's objects is evaluated on those objects' targets only
+    only = ([f"obj_ids=[{','.join(str(o) for o in trainer.obj_ids)}]"]
+            if set(trainer.obj_ids) != set(infos) else [])
+
     t1 = time.time()
     rep, _ = evaluate_features(ckpt, a.dataset, "test", a.scenes, max_items=a.feature_items,
                                n_pictures=0, progress=False)
@@ -189,7 +193,7 @@ def main(argv=None) -> int:
         # a fresh evaluation each time: the checkpoint may have changed since a previous one
         if ev_out.exists():
             shutil.rmtree(ev_out)
-        if ev.main(eval_argv(a.dataset, ckpt, ev_out, s, "n_overlays=0", "progress=false")):
+        if ev.main(eval_argv(a.dataset, ckpt, ev_out, s, "n_overlays=0", "progress=false", *only)):
             print(f"learning_speed: evaluation of scene {s} failed", file=sys.stderr)
             return 1
         m = json.loads((ev_out / "metrics.json").read_text())
@@ -200,7 +204,7 @@ def main(argv=None) -> int:
         if (ev_out / "stages" / "medoid.csv").exists():
             if ev.main(["--config", "configs/eval.yaml", "--dataset", a.dataset, "--split", "test",
                         "--results", str(ev_out / "stages" / "medoid.csv"), "--out", str(med_out),
-                        f"scene_ids=[{s}]", "vsd=false", "n_overlays=0", "progress=false"]) == 0:
+                        f"scene_ids=[{s}]", "vsd=false", "n_overlays=0", "progress=false", *only]) == 0:
                 mm = json.loads((med_out / "metrics.json").read_text())
         poses[f"scene{s}"] = summarise(m, mm, asym, sym)
     t_eval = time.time() - t1

@@ -67,6 +67,24 @@ def test_budget_run_and_its_json(tiny_ds, tiny_refs, tmp_path, capsys):
     assert ls.main(["--table", str(tmp_path / "empty")]) == 2
 
 
+def test_model_of_some_objects_is_evaluated_on_their_targets(tiny_ds, tiny_refs, tmp_path, capsys):
+    """data.obj_ids=[1] on a dataset of objects 1 and 2: the poses are scored on object 1's
+    targets only (the eval would refuse a dataset with objects the checkpoint does not know)."""
+    cfg = tmp_path / "train.yaml"
+    cfg.write_text("seed: 0\n")
+    out = tmp_path / "one"
+    argv = ["--minutes", "0.02", "--name", "one", "--out", str(out), "--dataset", tiny_ds["root"],
+            "--refs", str(tiny_refs), "--config", str(cfg), "--feature-items", "4", *TINY,
+            "data.obj_ids=[1]"]
+    assert ls.main(argv) == 0
+    res = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    for s in (1, 2):
+        m = json.loads((out / f"eval_s{s}" / "metrics.json").read_text())
+        assert sorted(m["per_object"]) == ["1"]
+        assert res["poses"][f"scene{s}"]["targets"] == m["per_object"]["1"]["num_targets"] > 0
+        assert res["poses"][f"scene{s}"]["refined_sym"] is None
+
+
 def test_missing_data_is_a_clear_error(tmp_path, capsys):
     assert ls.main(["--dataset", str(tmp_path / "nope"), "--refs", str(tmp_path)]) == 2
     assert "needs a dataset" in capsys.readouterr().err
