@@ -422,9 +422,10 @@ class Trainer:
         cfg, dev = self.cfg, self.device
         b = {k: v.to(dev) for k, v in batch.items()}
         oi = b["obj_index"]
+        sym_R, sym_t = self.sym_R.to(dev)[oi], self.sym_t.to(dev)[oi]
         R_g, t_g = b["R"], b["t"]
         if cfg.loss.sym_canonical:  # the feature target at the canonical symmetric pose
-            R_g, t_g, _ = canonical_symmetric_pose(R_g, t_g, self.sym_R.to(dev)[oi], self.sym_t.to(dev)[oi])
+            R_g, t_g, _ = canonical_symmetric_pose(R_g, t_g, sym_R, sym_t)
         gt = self.render(b["obj_id"], R_g, t_g, b["K"], 64, 64)
         modal = b["mask_visib"] * gt["mask"]
         image = b["image"]
@@ -445,7 +446,7 @@ class Trainer:
             loss, parts = self.criterion.features_only(ext, target)
         else:
             out = self.net(image, oi, b["K"], self.refs, render_fn=self.render)
-            loss, parts = self.criterion(out, target, self.sym_R.to(dev)[oi], self.sym_t.to(dev)[oi])
+            loss, parts = self.criterion(out, target, sym_R, sym_t)
         with self.timer.scope("backward"):
             self.opt.zero_grad(set_to_none=True)
             loss.backward()

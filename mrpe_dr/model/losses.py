@@ -30,7 +30,7 @@ from dataclasses import dataclass
 
 import torch
 
-from ..geometry import grid_loss
+from ..geometry import grid_loss, symmetric_poses
 from .extractor import FEATURE_SIZE
 
 __all__ = ["LossConfig", "masked_l1", "feature_losses", "feature_loss", "pose_loss", "mrpe_loss",
@@ -155,9 +155,7 @@ def pose_loss(R: torch.Tensor, t: torch.Tensor, R_gt: torch.Tensor, t_gt: torch.
         sym_R = torch.eye(3, dtype=R.dtype, device=R.device).expand(B, 1, 3, 3)
     if sym_t is None:
         sym_t = torch.zeros(sym_R.shape[:-1], dtype=R.dtype, device=R.device)
-    S = sym_R.shape[1]
-    R_gts = R_gt[:, None] @ sym_R  # (B,S,3,3)
-    t_gts = (R_gt[:, None] @ sym_t[..., None])[..., 0] + t_gt[:, None]  # (B,S,3)
+    R_gts, t_gts = symmetric_poses(R_gt, t_gt, sym_R, sym_t)  # (B,S,3,3), (B,S,3)
 
     def per_pose(x, tail):  # (B, ...) -> (B, 1.. (extra), S or 1, *tail)
         return x.reshape(B, *([1] * extra), -1, *tail)
