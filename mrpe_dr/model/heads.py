@@ -36,6 +36,7 @@ from dataclasses import dataclass, field
 
 import torch
 import torch.nn as nn
+import torch.nn.functional as F
 
 from ..geometry import IDENTITY_6D
 from .extractor import FEATURE_SIZE
@@ -154,22 +155,41 @@ class PoseHead(nn.Module):
     channels_last: bool = False
     """Run the convolutions in NHWC memory order (set by MRPE, with the weights converted)."""
 
-    def forward(self, x: torch.Tensor, refs: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    def forward(self, x: torch.Tensor, refs: torch.Tensor | None = None,
+                r_index: torch.Tensor | None = None,
+                yq: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         """``x`` (B, in_channels, 64, 64) -> (v_rot (B,6), v_xyz (B,3)); with ``refs``
-        (B,M,C_r,64,64), ``x`` is the query part only and the result is
-        :meth:`forward_pairs` ``(x, refs)``."""
+        (B,M,C_r,64,64) (or distinct ones and ``r_index``), ``x`` is the query part only and the
+        result is :meth:`forward_pairs` ``(x, refs, r_index, yq)``."""
         if refs is not None:
-            return self.forward_pairs(x, refs)
+            return self.forward_pairs(x, refs, r_index, yq)
         if x.shape[1] != self.in_channels or x.shape[-1] != self.feature_size \
                 or x.shape[-2] != self.feature_size:
             raise ValueError(f"PoseHead expects (B,{self.in_channels},{self.feature_size},"
                              f"{self.feature_size}), got {tuple(x.shape)}")
         with compute_scope(self.precision, x.device):
-            if self.channels_last:
-                x = x.contiguous(memory_format=torch.channels_last)
-            return self._out(self.fc(self.convs(x)))
+            return self._out(self.fc(self.convs(self.prepare(x))))
 
-    def forward_pairs(self, q: torch.Tensor, r: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def prepare(self, x: torch.Tensor) -> torch.Tensor:
+        """``x`` in the compute dtype and memory format of the convolutions, in one copy (none
+        when it is already there): bfloat16 under ``precision='bf16'`` (what autocast would
+        cast it to anyway), NHWC with ``channels_last``. Prepare a tensor that several calls
+        consume once, and hand them the result."""
+        dtype = torch.bfloat16 if self.precision == "bf16" and x.is_floating_point() else x.dtype
+        fmt = torch.channels_last if self.channels_last and x.dim() == 4 else torch.preserve_format
+        return x.to(dtype=dtype, memory_format=fmt)
+
+    def query_conv(self, q: torch.Tensor) -> torch.Tensor:
+        """The query channels' share of the first conv: ``conv_q(q)``, q (B,C_q,H,W) ->
+        (B,C_1,H/2,W/2) in the compute precision; :meth:`forward_pairs` takes it as ``yq`` when
+        the same query meets several reference parts (the refinement iterations)."""
+        conv0 = self.convs[0]
+        with compute_scope(self.precision, q.device):
+            return F.conv2d(self.prepare(q), conv0.weight[:, :q.shape[1]], stride=conv0.stride,
+                            padding=conv0.padding)
+
+    def forward_pairs(self, q: torch.Tensor, r: torch.Tensor, r_index: torch.Tensor | None = None,
+                      yq: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         """``forward(concat(q, r_i))`` for every pair of a query and its M references, without
         building the concatenation: q (B,C_q,H,W), r (B,M,C_r,H,W) -> v_rot (B*M,6),
         v_xyz (B*M,3), rows in (b, i) order.
@@ -177,22 +197,32 @@ class PoseHead(nn.Module):
         The first conv is linear and bias-free, so ``conv([q, r_i]) = conv_q(q) + conv_r(r_i)``
         with its weight split by input channel: ``conv_q(q)`` runs once per query instead of M
         times, and the (B*M, C_q+C_r, 64, 64) concatenation is never copied. Same result as
-        ``forward`` up to float rounding."""
-        B, M = r.shape[:2]
-        if q.shape[1] + r.shape[2] != self.in_channels or q.shape[0] != B:
+        ``forward`` up to float rounding.
+
+        ``r_index`` (B,) long: ``r`` is (U,M,C_r,H,W) and query ``b`` pairs with the references
+        ``r[r_index[b]]`` (samples of the same object share them): ``conv_r`` then runs once per
+        distinct reference, U*M times instead of B*M. ``yq``: :meth:`query_conv` ``(q)``,
+        computed by the caller once for several calls with the same ``q``."""
+        B = q.shape[0]
+        M = r.shape[1]
+        cq = q.shape[1]
+        if r_index is None and r.shape[0] != B:
+            raise ValueError(f"PoseHead.forward_pairs: q {tuple(q.shape)} and r {tuple(r.shape)} "
+                             f"do not make (B*M,{self.in_channels},...) pairs")
+        if r_index is not None and tuple(r_index.shape) != (B,):
+            raise ValueError(f"PoseHead.forward_pairs: r_index must be ({B},), got {tuple(r_index.shape)}")
+        if cq + r.shape[2] != self.in_channels:
             raise ValueError(f"PoseHead.forward_pairs: q {tuple(q.shape)} and r {tuple(r.shape)} "
                              f"do not make (B*M,{self.in_channels},...) pairs")
         conv0 = self.convs[0]
-        cq = q.shape[1]
         with compute_scope(self.precision, q.device):
-            rf = r.flatten(0, 1)
-            if self.channels_last:
-                q = q.contiguous(memory_format=torch.channels_last)
-                rf = rf.contiguous(memory_format=torch.channels_last)
-            kw = dict(stride=conv0.stride, padding=conv0.padding)
-            yq = torch.nn.functional.conv2d(q, conv0.weight[:, :cq], **kw)
-            yr = torch.nn.functional.conv2d(rf, conv0.weight[:, cq:], **kw)
-            y = (yr.unflatten(0, (B, M)) + yq[:, None]).flatten(0, 1)
+            if yq is None:
+                yq = self.query_conv(q)
+            yr = F.conv2d(self.prepare(r.flatten(0, 1)), conv0.weight[:, cq:], stride=conv0.stride,
+                          padding=conv0.padding).unflatten(0, (r.shape[0], M))
+            if r_index is not None:
+                yr = yr[r_index.to(yr.device)]
+            y = (yr + yq[:, None]).flatten(0, 1)
             return self._out(self.fc(self.convs[1:](y)))
 
     def _out(self, h: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

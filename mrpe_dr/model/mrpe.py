@@ -338,15 +338,20 @@ class MRPE(nn.Module):
         return ext, F_q
 
     def refine(self, F_q: torch.Tensor, obj_ids: torch.Tensor, R: torch.Tensor, t: torch.Tensor,
-               K_q: torch.Tensor, render_fn: RenderFn, n_iters: int) -> list:
+               K_q: torch.Tensor, render_fn: RenderFn, n_iters: int,
+               F_q_prepared: torch.Tensor | None = None) -> list:
         """Stage 5: ``n_iters`` single-reference iterations from the pose ``R`` (B,3,3), ``t``
         (B,3) of objects ``obj_ids`` (B,) (BOP ids): render ``F_m`` at the current pose with
         ``K_q`` (B,3,3) at 64x64, the second head on ``concat(F_q, F_m)``, plain update.
         Returns the list of ``(R_k, t_k)``, one per iteration; the input pose of every iteration
-        is detached (see the module docstring)."""
+        is detached (see the module docstring). ``F_q_prepared``: ``F_q`` already cast by
+        ``PoseHead.prepare`` (saves a copy when the caller has it)."""
         S = FEATURE_SIZE
         refined = []
         R_cur, t_cur = R, t
+        # conv(concat(F_q, F_m)) = conv_q(F_q) + conv_m(F_m): the query's share once for all
+        # iterations (PoseHead.forward_pairs with M = 1)
+        yq = self.single_head.query_conv(F_q if F_q_prepared is None else F_q_prepared) if n_iters else None
         for _ in range(n_iters):
             R_in, t_in = R_cur.detach(), t_cur.detach()
             with torch.no_grad():
@@ -362,7 +367,7 @@ class MRPE(nn.Module):
                                      "'color' (wrap it with mrpe_dr.render.SurfaceColors)")
                 color = r["color"].to(F_q, copy=True)
             F_m = render_feature(self.encode(coords, mask, R_in, K_q, color), mask_visib, mask)
-            dv_rot, dv_xyz = self.single_head(torch.cat((F_q, F_m), dim=1))
+            dv_rot, dv_xyz = self.single_head(F_q, F_m[:, None], yq=yq)
             R_cur, t_cur = plain_update(dv_rot, dv_xyz, R_in, t_in, K_q, S)
             refined.append((R_cur, t_cur))
         return refined
@@ -388,9 +393,12 @@ class MRPE(nn.Module):
         t_r = refs.t[refs_idx].to(image)
         K_r = refs.K[refs_idx].to(image)
         M = R_r.shape[1]
-        F_r = refs.features(refs_idx, self.cfg.extractor.feature, self.cfg.extractor.n_freqs).to(image)
-        # = multi_head(concat(F_q, F_r^i)) for each i, without copying F_q M times
-        v_rot, v_xyz = self.multi_head(F_q, F_r)
+        # F_r of the batch's distinct objects only; = multi_head(concat(F_q, F_r^i)) for each
+        # sample and reference i, without copying F_q M times nor encoding a reference twice
+        rows, r_index = torch.unique(refs_idx, return_inverse=True)
+        F_r = refs.features(rows, self.cfg.extractor.feature, self.cfg.extractor.n_freqs).to(image)
+        F_qc = self.multi_head.prepare(F_q)  # one cast for both heads (same precision, format)
+        v_rot, v_xyz = self.multi_head(F_qc, F_r, r_index=r_index)
         v_rot, v_xyz = v_rot.view(B, M, 6), v_xyz.view(B, M, 3)
         R_c, t_c = untangled_update(v_rot, v_xyz, R_r, t_r, K_r, K_q[:, None], S)
 
@@ -399,7 +407,7 @@ class MRPE(nn.Module):
 
         # --- single-reference refinement (pose detached between iterations)
         obj_ids = refs.obj_ids[refs_idx.cpu()]
-        refined = self.refine(F_q, obj_ids, R_m, t_m, K_q, render_fn, n_iters) if n_iters else []
+        refined = self.refine(F_q, obj_ids, R_m, t_m, K_q, render_fn, n_iters, F_qc) if n_iters else []
         R_cur, t_cur = refined[-1] if refined else (R_m, t_m)
 
         out = dict(ext)

@@ -81,6 +81,62 @@ def test_forward_pairs_equals_the_concatenation():
         head(q, r[:, :, :5])
 
 
+def test_shared_references_and_query_conv_equal_the_concatenation():
+    """``r_index`` (distinct references, each sample pointing at its object's) and a
+    precomputed ``yq = query_conv(q)`` give forward(concat) and its gradients, with respect to
+    the weights and to both inputs."""
+    from mrpe_dr.model import PoseHead, PoseHeadConfig
+
+    torch.manual_seed(0)
+    head = PoseHead(13 + 7, PoseHeadConfig(conv_widths=(8, 8, 16), fc_dims=(16, 16), groups=4)).double()
+    for lin in (head.rot, head.xyz):
+        torch.nn.init.normal_(lin.weight, std=0.1)
+    q = torch.randn(5, 13, 64, 64, dtype=torch.float64, requires_grad=True)
+    r = torch.randn(3, 2, 7, 64, 64, dtype=torch.float64, requires_grad=True)  # 3 objects, M = 2
+    idx = torch.tensor([0, 2, 2, 1, 0])
+    x = torch.cat((q[:, None].expand(5, 2, 13, 64, 64), r[idx]), dim=2).flatten(0, 1)
+    a = head(x)
+    b = head(q, r, r_index=idx)
+    c = head(q, r, r_index=idx, yq=head.query_conv(q))
+    for got in (b, c):
+        assert got[0].shape == (10, 6) and got[1].shape == (10, 3)
+        assert torch.allclose(a[0], got[0], atol=1e-10) and torch.allclose(a[1], got[1], atol=1e-10)
+    wrt = (head.convs[0].weight, head.fc[1].weight, q, r)
+    ga = torch.autograd.grad(a[0].sum() + a[1].square().sum(), wrt)
+    for got in (b, c):
+        gb = torch.autograd.grad(got[0].sum() + got[1].square().sum(), wrt)
+        for u, v in zip(ga, gb):
+            assert torch.allclose(u, v, atol=1e-9)
+    # M = 1 with a shared yq is the single-reference head's refinement call
+    m = torch.randn(5, 7, 64, 64, dtype=torch.float64)
+    d = head(torch.cat((q, m), dim=1))
+    e = head(q, m[:, None], yq=head.query_conv(q))
+    assert torch.allclose(d[0], e[0], atol=1e-10) and torch.allclose(d[1], e[1], atol=1e-10)
+    with pytest.raises(ValueError, match="r_index"):
+        head(q, r, r_index=idx[:3])
+
+
+@pytest.mark.parametrize("precision", ["fp32", "bf16"])
+def test_prepare_casts_once_to_the_compute_format(precision):
+    """``prepare``: the conv input's dtype (bf16 under 'bf16') and NHWC order in one copy, and
+    a no-op on a tensor already prepared; the head's output does not depend on it."""
+    from mrpe_dr.model import PoseHead, PoseHeadConfig
+
+    torch.manual_seed(0)
+    head = PoseHead(20, PoseHeadConfig(conv_widths=(8, 8, 16), fc_dims=(16, 16), groups=4))
+    for lin in (head.rot, head.xyz):
+        torch.nn.init.normal_(lin.weight, std=0.1)
+    head.precision, head.channels_last = precision, True
+    head.to(memory_format=torch.channels_last)
+    x = torch.randn(2, 20, 64, 64)
+    p = head.prepare(x)
+    assert p.is_contiguous(memory_format=torch.channels_last)
+    assert p.dtype == (torch.bfloat16 if precision == "bf16" else torch.float32)
+    assert head.prepare(p) is p
+    a, b = head(x), head(p)
+    assert torch.equal(a[0], b[0]) and torch.equal(a[1], b[1])
+
+
 def _dead_fc1_units(fc_activation: str, steps: int = 40) -> int:
     """Units of the first FC layer that get no gradient on fresh inputs after ``steps`` AdamW
     steps at lr 1e-3 (the CPU recipe's) on non-negative inputs (what the convs hand the FC)."""
