@@ -69,6 +69,14 @@ def test_positional_encoding_image_background_and_consistency():
     assert torch.equal(positional_encoding_image(coords, mask, background=-1.0), out)  # bool mask
     with pytest.raises(ValueError):
         positional_encoding_image(coords, mask[..., :5])
+    assert out.is_contiguous()  # image layout, not a channels-last view
+    # any leading dims (the reference bank's (O, M, 3, H, W)), and n_freqs = 1
+    out5 = positional_encoding_image(coords.view(1, 2, 3, 6, 7), mask.view(1, 2, 1, 6, 7), 5, -1.0)
+    assert torch.equal(out5.view(2, 30, 6, 7), out)
+    assert torch.equal(positional_encoding_image(coords, mask, 1, -1.0), out[:, :6])
+    # differentiable in the coordinates (zero gradient on the background)
+    c = coords.double().requires_grad_(True)
+    assert torch.autograd.gradcheck(lambda x: positional_encoding_image(x, mask, 2), (c,))
 
 
 def test_positional_encoding_grad():
