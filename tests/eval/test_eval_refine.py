@@ -66,7 +66,10 @@ class _FixedHead(torch.nn.Module):
         self.fc = head.fc  # so the unit hooks have something to attach to
         self.v_xyz = torch.tensor(v_xyz)
 
-    def forward(self, x):
+    def query_conv(self, q):  # PoseHead's interface as MRPE.refine calls it
+        return None
+
+    def forward(self, x, refs=None, r_index=None, yq=None):
         B = x.shape[0]
         return torch.tensor(IDENTITY_6D).expand(B, 6), self.v_xyz.expand(B, 3)
 
