@@ -394,7 +394,7 @@ class MRPE(nn.Module):
         K_r = refs.K[refs_idx].to(image)
         M = R_r.shape[1]
         # F_r of the batch's distinct objects only; = multi_head(concat(F_q, F_r^i)) for each
-        # sample and reference i, without copying F_q M times nor encoding a reference twice
+        # sample and reference i, without copying F_q M times nor convolving a reference twice
         rows, r_index = torch.unique(refs_idx, return_inverse=True)
         F_r = refs.features(rows, self.cfg.extractor.feature, self.cfg.extractor.n_freqs).to(image)
         F_qc = self.multi_head.prepare(F_q)  # one cast for both heads (same precision, format)
