@@ -75,6 +75,13 @@ def normalize_coords(p, center, scale):
     return (p - center) / scale
 
 
+def _frequencies(n_freqs: int, like: torch.Tensor) -> torch.Tensor:
+    """The PE's angular frequencies ``pi 2^k``, k = 0..N-1: (N,) in ``like``'s dtype and device."""
+    if int(n_freqs) != n_freqs or n_freqs < 1:
+        raise ValueError(f"n_freqs must be a positive integer, got {n_freqs}")
+    return math.pi * (2.0 ** torch.arange(n_freqs, dtype=like.dtype, device=like.device))
+
+
 def positional_encoding(x: torch.Tensor, n_freqs: int = 5) -> torch.Tensor:
     """NeRF positional encoding of the last dim (layout in the module docstring).
 
@@ -86,10 +93,7 @@ def positional_encoding(x: torch.Tensor, n_freqs: int = 5) -> torch.Tensor:
     """
     if not isinstance(x, torch.Tensor) or x.dim() < 1:
         raise ValueError("x must be a torch.Tensor of shape (..., D)")
-    if int(n_freqs) != n_freqs or n_freqs < 1:
-        raise ValueError(f"n_freqs must be a positive integer, got {n_freqs}")
-    freqs = math.pi * (2.0 ** torch.arange(n_freqs, dtype=x.dtype, device=x.device))  # (N,)
-    a = x[..., None, :] * freqs[:, None]  # (..., N, D)
+    a = x[..., None, :] * _frequencies(n_freqs, x)[:, None]  # (..., N, D)
     enc = torch.cat((torch.sin(a), torch.cos(a)), dim=-1)  # (..., N, 2D)
     return enc.flatten(-2)
 
@@ -111,12 +115,9 @@ def positional_encoding_image(coords: torch.Tensor, mask: torch.Tensor, n_freqs:
     if mask.dim() < 3 or mask.shape[-3] != 1 or mask.shape[-2:] != coords.shape[-2:]:
         raise ValueError(f"mask must have shape (..., 1, H, W) matching coords {tuple(coords.shape)}, "
                          f"got {tuple(mask.shape)}")
-    if int(n_freqs) != n_freqs or n_freqs < 1:
-        raise ValueError(f"n_freqs must be a positive integer, got {n_freqs}")
     # positional_encoding's channel layout, computed in image layout (contiguous (..., 6N, H, W),
     # ~2.6x faster than encoding a channels-last view and moving the channels back)
-    freqs = math.pi * (2.0 ** torch.arange(n_freqs, dtype=coords.dtype, device=coords.device))
-    a = coords.unsqueeze(-4) * freqs.view(-1, 1, 1, 1)  # (..., N, 3, H, W)
+    a = coords.unsqueeze(-4) * _frequencies(n_freqs, coords).view(-1, 1, 1, 1)  # (..., N, 3, H, W)
     enc = torch.stack((torch.sin(a), torch.cos(a)), dim=-4).flatten(-5, -3)  # (..., N*2*3, H, W)
     obj = mask > 0.5 if mask.dtype != torch.bool else mask
     return enc.masked_fill(~obj, background)

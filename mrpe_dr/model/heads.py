@@ -206,12 +206,9 @@ class PoseHead(nn.Module):
         B = q.shape[0]
         M = r.shape[1]
         cq = q.shape[1]
-        if r_index is None and r.shape[0] != B:
-            raise ValueError(f"PoseHead.forward_pairs: q {tuple(q.shape)} and r {tuple(r.shape)} "
-                             f"do not make (B*M,{self.in_channels},...) pairs")
         if r_index is not None and tuple(r_index.shape) != (B,):
             raise ValueError(f"PoseHead.forward_pairs: r_index must be ({B},), got {tuple(r_index.shape)}")
-        if cq + r.shape[2] != self.in_channels:
+        if cq + r.shape[2] != self.in_channels or (r_index is None and r.shape[0] != B):
             raise ValueError(f"PoseHead.forward_pairs: q {tuple(q.shape)} and r {tuple(r.shape)} "
                              f"do not make (B*M,{self.in_channels},...) pairs")
         conv0 = self.convs[0]
