@@ -55,6 +55,10 @@ def load_checkpoint(path, map_location="cpu") -> dict:
         # written before the option existed: those heads were built with ReLU (the default is
         # now LeakyReLU, see mrpe_dr.model.heads)
         head["fc_activation"] = "relu"
+    ext = ck["model_config"].get("extractor") if isinstance(ck["model_config"], dict) else None
+    if isinstance(ext, dict) and "class_code" not in ext:
+        # written before the option existed: the class code had a ReLU on the embedding
+        ext["class_code"] = "relu"
     return ck
 
 

@@ -36,14 +36,24 @@ Seven conv layers with two upsamplings: at 16x16 two 3x3 convs, bilinear x2, two
 32x32, bilinear x2, two 3x3 convs at 64x64, and a final 1x1 conv to ``2*C_g + 2`` channels. Each of
 the six 3x3 convs is followed by AdaIN (paper: ``alpha * (X - mu(X)) / sigma(X) + beta``,
 instance-wise per-channel mean and biased std with eps 1e-5, exactly ``F.instance_norm``'s
-statistics) and ReLU. ``alpha, beta`` of every layer come from the object class:
-``nn.Embedding(n_objects, embed_dim)`` (= one-hot -> FC) -> ReLU -> FC -> ReLU -> FC -> ReLU, then
-one linear layer per AdaIN layer to (alpha - 1, beta) (alpha = 1 + output, so the class code
-modulates around plain instance norm). ``adain=False`` (ablation "w/o AdaIN") replaces every AdaIN
+statistics; the affine step in float32) and ReLU. ``alpha, beta`` of every layer come from the
+object class: ``nn.Embedding(n_objects, embed_dim)`` (= one-hot -> FC) -> FC -> LeakyReLU -> FC ->
+LeakyReLU, then one linear layer per AdaIN layer to (alpha - 1, beta) (alpha = 1 + output, so the
+class code modulates around plain instance norm), all in float32. ``class_code='relu'`` is the
+code before 2026-12-18 (ReLU after the embedding and in the MLP, where a code dimension that went
+negative for a class was dead for good). ``adain=False`` (ablation "w/o AdaIN") replaces every AdaIN
 by a class-agnostic ``InstanceNorm2d(affine=True)``; ``obj_index`` is then ignored.
 ``class_head=True`` (ours, off by default) gives every class its own final 1x1 layer
 (:class:`ClassOutput`), as GDR-Net / CDPN do for multi-object coordinate regression: AdaIN can
 only scale and shift the last layer's channels per class, a class's own output layer can mix them.
+
+Capacity per object (ours): ``per_object='tail'`` gives every object its own copy of the two
+64x64 decoder convs, the 64x64 skip and the output layer (SurfEmb gives each object a decoder of
+its own on a shared encoder: ``'decoder'``; ZebraPose / CheckerPose train a network per object:
+``'extractor'``). A mixed batch runs each object's part on that object's rows only
+(:func:`per_object_rows`), so the FLOPs per sample are those of the shared network; every part
+can be warm-started from a shared model (:func:`expand_shared_state`). In ``'extractor'`` mode the
+encoder's BatchNorm sees only its object's rows of a batch.
 
 Skip connections (our choice, the paper is silent): with ``skips=True`` the deepest encoder feature
 whose resolution is 32x32 (resp. 64x64), if there is one, is added to the decoder after the first
@@ -67,8 +77,9 @@ The input is normalized with the ImageNet mean/std inside the extractor.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
+from typing import Callable, Literal
 
 import torch
 import torch.nn as nn
@@ -79,7 +90,8 @@ from .precision import compute_scope
 __all__ = [
     "ExtractorConfig", "FeatureExtractor", "ClassOutput", "AdaIN", "adain", "ResNetEncoder", "ConvNeXtEncoder",
     "build_encoder", "load_pretrained_encoder", "convert_convnext_official", "FEATURE_SIZE",
-    "FEATURE_TYPES", "geo_channels",
+    "FEATURE_TYPES", "geo_channels", "CLASS_CODES", "PER_OBJECT_MODES", "per_object_rows",
+    "expand_shared_state",
 ]
 
 FEATURE_SIZE = 64
@@ -89,6 +101,16 @@ FEATURE_TYPES = ("pe", "xyz", "xyz_ray", "pe_ray", "rgb")
 """Geometric feature types (paper, ablation I (a)): gamma_N(X,Y,Z), (X,Y,Z), (X,Y,Z,d),
 gamma_N(X,Y,Z,d), with d the unit camera ray direction in the object frame, and (R,G,B), the
 unlit surface colour (render-and-compare)."""
+
+
+CLASS_CODES = ("linear", "relu")
+"""``ExtractorConfig.class_code`` choices."""
+
+PER_OBJECT_MODES = ("none", "tail", "decoder", "extractor")
+"""``ExtractorConfig.per_object`` choices, from all shared to all per object."""
+
+_FIRST_OWN_LAYER = {"none": 6, "tail": 4, "decoder": 0}
+"""First decoder conv (0..5; 6: none) that each object has its own copy of, per mode."""
 
 
 def geo_channels(feature: str, n_freqs: int) -> int:
@@ -139,6 +161,17 @@ class ExtractorConfig:
     class_head: bool = False
     """One final 1x1 output layer per object class (GDR-Net/CDPN style) instead of one shared by
     all; False: the shared layer (the paper). Same FLOPs; n_objects x the layer's parameters."""
+    class_code: Literal["linear", "relu"] = "linear"
+    """How the class code feeds the AdaIN MLP: 'linear' (the embedding straight into the first
+    FC, LeakyReLU(0.1) in the MLP: no code dimension can die), 'relu' (ReLU on the embedding and
+    in the MLP, the code before 2026-12-18: a dimension that goes negative for a class never gets
+    a gradient again; checkpoints written before the key existed load as 'relu')."""
+    per_object: Literal["none", "tail", "decoder", "extractor"] = "none"
+    """Capacity of each object's own: 'none' (one network for all, the paper), 'tail' (every
+    object its own copy of the two 64x64 decoder convs, their skip and the output layer, SurfEmb-
+    style), 'decoder' (its own decoder on a shared encoder), 'extractor' (its own extractor). A
+    batch runs each object's part on that object's rows: FLOPs per sample stay those of one
+    network; parameters of the part x n_objects."""
     pretrained_path: str | None = None
     """Local ImageNet state dict for the encoder (torchvision names or official ConvNeXt)."""
 
@@ -164,6 +197,14 @@ class ExtractorConfig:
             raise ValueError(f"key 'input_size': must be 16 * 2^k >= 64 (64, 128, 256, 512), got {s}")
         if self.n_freqs < 1 or self.n_objects < 1 or self.embed_dim < 1:
             raise ValueError("keys 'n_freqs', 'n_objects', 'embed_dim' must be >= 1")
+        if self.class_code not in CLASS_CODES:
+            raise ValueError(f"key 'class_code': expected one of {list(CLASS_CODES)}, got {self.class_code!r}")
+        if self.per_object not in PER_OBJECT_MODES:
+            raise ValueError(f"key 'per_object': expected one of {list(PER_OBJECT_MODES)}, "
+                             f"got {self.per_object!r}")
+        if self.per_object != "none" and self.class_head:
+            raise ValueError("keys 'per_object'/'class_head': a per-object part has its own output "
+                             "layer already; set class_head=false")
 
     def __post_init__(self) -> None:
         for k in ("depths", "widths", "decoder_widths"):
@@ -207,9 +248,12 @@ def adain(x: torch.Tensor, alpha: torch.Tensor, beta: torch.Tensor, eps: float =
     mu, sigma: per-sample per-channel mean and biased std over H,W; sigma = sqrt(var + eps).
     The normalisation is ``F.instance_norm`` (exactly these statistics; one fused kernel, ~3x
     faster forward + backward on CPU than the same formula written out with mean and var).
+    The affine step runs in float32 whatever ``x``'s dtype (under bf16 autocast an alpha near 1
+    would move in steps of 0.4-0.8 %); the result has ``x``'s dtype.
     """
     xn = F.instance_norm(x, eps=eps)
-    return alpha[:, :, None, None].to(xn.dtype) * xn + beta[:, :, None, None].to(xn.dtype)
+    y = alpha[:, :, None, None].float() * xn.float() + beta[:, :, None, None].float()
+    return y.to(x.dtype)
 
 
 class AdaIN(nn.Module):
@@ -226,24 +270,38 @@ class AdaIN(nn.Module):
 class ClassEmbedding(nn.Module):
     """Object class -> (alpha_i (B,C_i), beta_i (B,C_i)) for each AdaIN layer i.
 
-    ``nn.Embedding`` (= one-hot x FC) -> ReLU -> FC -> ReLU -> FC -> ReLU -> per-layer FC to 2*C_i;
-    alpha = 1 + first half, beta = second half.
+    ``code='linear'``: ``nn.Embedding`` (= one-hot x FC) -> FC -> LeakyReLU(0.1) -> FC ->
+    LeakyReLU(0.1) -> per-layer FC to 2*C_i, so every code dimension passes a gradient;
+    ``code='relu'``: ReLU after the embedding and in the MLP (the code before 2026-12-18).
+    alpha = 1 + first half, beta = second half. Always computed in float32 (autocast off).
     """
 
-    def __init__(self, n_objects: int, embed_dim: int, channels: list[int]):
+    def __init__(self, n_objects: int, embed_dim: int, channels: list[int], code: str = "linear"):
         super().__init__()
+        self.code = code
         self.embed = nn.Embedding(n_objects, embed_dim)
-        self.mlp = nn.Sequential(nn.ReLU(inplace=False), nn.Linear(embed_dim, embed_dim), nn.ReLU(),
-                                 nn.Linear(embed_dim, embed_dim), nn.ReLU())
+
+        def act() -> nn.Module:
+            return nn.ReLU() if code == "relu" else nn.LeakyReLU(0.1)
+        # index 0 (no parameters) keeps the state-dict keys of both codes equal
+        self.mlp = nn.Sequential(nn.ReLU() if code == "relu" else nn.Identity(),
+                                 nn.Linear(embed_dim, embed_dim), act(),
+                                 nn.Linear(embed_dim, embed_dim), act())
         self.heads = nn.ModuleList(nn.Linear(embed_dim, 2 * c) for c in channels)
         self.channels = list(channels)
 
+    def hidden(self, obj_index: torch.Tensor) -> torch.Tensor:
+        """The MLP's output (B, embed_dim) that the per-layer heads read, in float32."""
+        with torch.autocast(device_type=obj_index.device.type, enabled=False):
+            return self.mlp(self.embed(obj_index))
+
     def forward(self, obj_index: torch.Tensor) -> list[tuple[torch.Tensor, torch.Tensor]]:
-        h = self.mlp(self.embed(obj_index))
+        h = self.hidden(obj_index)
         out = []
-        for head, c in zip(self.heads, self.channels):
-            ab = head(h)
-            out.append((1.0 + ab[:, :c], ab[:, c:]))
+        with torch.autocast(device_type=obj_index.device.type, enabled=False):
+            for head, c in zip(self.heads, self.channels):
+                ab = head(h)
+                out.append((1.0 + ab[:, :c], ab[:, c:]))
         return out
 
 
@@ -515,11 +573,62 @@ class ClassOutput(nn.Module):
         return (y + self.bias[obj_index].to(x.dtype)[:, :, None]).reshape(b, -1, h, w)
 
 
+def per_object_rows(parts: nn.ModuleList, obj_index: torch.Tensor,
+                    fn: Callable[[nn.Module, torch.Tensor], torch.Tensor]) -> torch.Tensor:
+    """Run each object's own part on its rows: ``fn(parts[o], rows_o)`` for every distinct ``o``
+    of ``obj_index`` (B,) long, ``rows_o`` (B_o,) long the batch rows of object o; the results
+    (B_o, ...) are put back in batch order -> (B, ...). Differentiable; FLOPs of one pass over B.
+    """
+    objs = torch.unique(obj_index).tolist()
+    rows = [torch.nonzero(obj_index == o).squeeze(1) for o in objs]
+    outs = [fn(parts[o], r) for o, r in zip(objs, rows)]
+    if len(outs) == 1:
+        return outs[0]
+    order = torch.cat(rows)
+    inverse = torch.empty_like(order)
+    inverse[order] = torch.arange(len(order), device=order.device)
+    return torch.cat(outs)[inverse]
+
+
+class _RowsOf:
+    """``feats[i][rows]`` on demand (a per-object part slices only the features it reads)."""
+
+    def __init__(self, feats: list[torch.Tensor], rows: torch.Tensor):
+        self.feats, self.rows = feats, rows
+
+    def __getitem__(self, i: int) -> torch.Tensor:
+        return self.feats[i][self.rows]
+
+
+def _upsample(y: torch.Tensor) -> torch.Tensor:
+    return F.interpolate(y, scale_factor=2, mode="bilinear", align_corners=False)
+
+
+class _DecoderLayers(nn.Module):
+    """Decoder convs ``first..5`` (``dec``, a list of 6 with ``nn.Identity`` before ``first``, so
+    the state-dict keys keep the layer numbers), the skips they read and the output layer: an
+    object's own part (``per_object`` 'tail' / 'decoder')."""
+
+    def __init__(self, first: int, cin: list[int], dec: tuple[int, ...], use_adain: bool,
+                 skips: dict[int, int], c_out: int):
+        super().__init__()
+        self.dec = nn.ModuleList(nn.Identity() if i < first else _DecoderConv(cin[i], dec[i], use_adain)
+                                 for i in range(6))
+        self.skip32 = nn.Conv2d(skips[32], dec[1], 1) if 32 in skips and first <= 2 else None
+        self.skip64 = nn.Conv2d(skips[64], dec[3], 1) if 64 in skips and first <= 4 else None
+        self.out = nn.Conv2d(dec[5], c_out, 1)
+
+
 class FeatureExtractor(nn.Module):
     """MRPE feature extractor; see the module docstring.
 
     ``forward(image (B,3,S,S) float in [0,1], obj_index (B,) long) -> dict(G (B,C_g,64,64),
     E (B,C_g,64,64) in [0,2], mask_visib (B,1,64,64) in [0,1], mask (B,1,64,64) in [0,1])``.
+
+    ``per_object`` other than 'none': ``parts[o]`` is object o's own part (decoder layers from
+    the first own one on, their skips, the output layer; or a whole one-class extractor), run
+    on the batch rows of object o (:func:`per_object_rows`); the shared layers before it run on
+    the whole batch. :func:`expand_shared_state` warm-starts the parts from a shared model.
     """
 
     def __init__(self, cfg: ExtractorConfig | None = None):
@@ -527,6 +636,15 @@ class FeatureExtractor(nn.Module):
         cfg = cfg or ExtractorConfig()
         cfg.validate()
         self.cfg = cfg
+        self.parts = None
+        g = cfg.geo_channels
+        if cfg.per_object == "extractor":  # one whole one-class extractor per object
+            one = replace(cfg, per_object="none", n_objects=1)
+            self.parts = nn.ModuleList(FeatureExtractor(one) for _ in range(cfg.n_objects))
+            self.encoder = self.embedding = self.out = self.skip32 = self.skip64 = None
+            self.register_buffer("mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
+            self.register_buffer("std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
+            return
         _, _, dec = cfg.resolved()
         self.encoder = build_encoder(cfg)
         if cfg.pretrained_path:
@@ -541,22 +659,31 @@ class FeatureExtractor(nn.Module):
         self._top = len(strides) - 1
         assert s // strides[self._top] == 16, (s, strides)
         self._skip_idx: dict[int, int] = {}
-        self.skip32 = self.skip64 = None
+        skip_cin: dict[int, int] = {}  # resolution -> input channels of its skip conv
         if cfg.skips:
-            for res, name in ((32, "skip32"), (64, "skip64")):
+            for res in (32, 64):
                 idx = [i for i, st in enumerate(strides) if s // st == res]
                 if idx:
                     self._skip_idx[res] = idx[-1]
-                    c_out = dec[1] if res == 32 else dec[3]  # = input channels of dec[2] / dec[4]
-                    setattr(self, name, nn.Conv2d(chans[idx[-1]], c_out, 1))
+                    skip_cin[res] = chans[idx[-1]]
+        self._first_own = _FIRST_OWN_LAYER[cfg.per_object]
+        first = self._first_own
         cin = [chans[self._top], dec[0], dec[1], dec[2], dec[3], dec[4]]
-        self.dec = nn.ModuleList(_DecoderConv(ci, co, cfg.adain) for ci, co in zip(cin, dec))
-        g = cfg.geo_channels
-        if cfg.class_head:
+        self.dec = nn.ModuleList(_DecoderConv(cin[i], dec[i], cfg.adain) if i < first else nn.Identity()
+                                 for i in range(6))
+        # the shared skips / output layer (those of the own part live in parts[o])
+        self.skip32 = nn.Conv2d(skip_cin[32], dec[1], 1) if 32 in skip_cin and first > 2 else None
+        self.skip64 = nn.Conv2d(skip_cin[64], dec[3], 1) if 64 in skip_cin and first > 4 else None
+        self.out = None
+        if first < 6:
+            self.parts = nn.ModuleList(_DecoderLayers(first, cin, dec, cfg.adain, skip_cin, 2 * g + 2)
+                                       for _ in range(cfg.n_objects))
+        elif cfg.class_head:
             self.out = ClassOutput(cfg.n_objects, dec[5], 2 * g + 2)
         else:
             self.out = nn.Conv2d(dec[5], 2 * g + 2, 1)
-        self.embedding = ClassEmbedding(cfg.n_objects, cfg.embed_dim, list(dec)) if cfg.adain else None
+        self.embedding = (ClassEmbedding(cfg.n_objects, cfg.embed_dim, list(dec), cfg.class_code)
+                          if cfg.adain else None)
 
     def _encoder_strides(self) -> list[int]:
         if isinstance(self.encoder, ResNetEncoder):
@@ -575,36 +702,74 @@ class FeatureExtractor(nn.Module):
             raise ValueError(f"FeatureExtractor expects {cfg.input_size}x{cfg.input_size} input "
                              f"(config input_size), got {h}x{w}")
         with compute_scope(self.precision, image.device):
-            out = self._forward(image, obj_index)
+            x = (image - self.mean) / self.std
+            if self.channels_last:
+                x = x.contiguous(memory_format=torch.channels_last)
+            o = self.raw_output(x, obj_index)
+            g = cfg.geo_channels
+            out = {
+                "G": torch.tanh(o[:, :g]),
+                "E": 2.0 * torch.sigmoid(o[:, g:2 * g]),
+                "mask_visib": torch.sigmoid(o[:, 2 * g:2 * g + 1]),
+                "mask": torch.sigmoid(o[:, 2 * g + 1:2 * g + 2]),
+            }
         return {k: v.float().contiguous() for k, v in out.items()}
 
-    def _forward(self, image: torch.Tensor, obj_index: torch.Tensor) -> dict[str, torch.Tensor]:
-        cfg = self.cfg
-        x = (image - self.mean) / self.std
-        if self.channels_last:
-            x = x.contiguous(memory_format=torch.channels_last)
+    def raw_output(self, x: torch.Tensor, obj_index: torch.Tensor) -> torch.Tensor:
+        """The output layer's pre-activations (B, 2C_g+2, 64, 64) of normalised images (B,3,S,S)."""
+        if self.cfg.per_object == "extractor":
+            zeros = torch.zeros_like(obj_index)
+            return per_object_rows(self.parts, obj_index,
+                                   lambda part, rows: part.raw_output(x[rows], zeros[rows]))
         feats = [f for _, f in self.encoder(x)]
         ab = self.embedding(obj_index) if self.embedding is not None else [None] * 6
-        y = feats[self._top]
-        y = self.dec[1](self.dec[0](y, ab[0]), ab[1])
-        y = F.interpolate(y, scale_factor=2, mode="bilinear", align_corners=False)
-        y = self._level(y, feats, 32, 2, ab)
-        y = self.dec[3](y, ab[3])
-        y = F.interpolate(y, scale_factor=2, mode="bilinear", align_corners=False)
-        y = self._level(y, feats, 64, 4, ab)
-        y = self.dec[5](y, ab[5])
-        o = self.out(y, obj_index) if self.cfg.class_head else self.out(y)
-        g = cfg.geo_channels
-        return {
-            "G": torch.tanh(o[:, :g]),
-            "E": 2.0 * torch.sigmoid(o[:, g:2 * g]),
-            "mask_visib": torch.sigmoid(o[:, 2 * g:2 * g + 1]),
-            "mask": torch.sigmoid(o[:, 2 * g + 1:2 * g + 2]),
-        }
+        y = self._decode(self, range(self._first_own), feats[self._top], feats, ab)
+        if self.parts is None:
+            return self.out(y, obj_index) if self.cfg.class_head else self.out(y)
 
-    def _level(self, y, feats, res: int, layer: int, ab) -> torch.Tensor:
-        """Add the skip feature at resolution ``res`` (if any) and apply decoder conv ``layer``."""
-        skip = self.skip32 if res == 32 else self.skip64
-        if skip is not None:
-            y = y + skip(feats[self._skip_idx[res]])
-        return self.dec[layer](y, ab[layer])
+        def own(part: _DecoderLayers, rows: torch.Tensor) -> torch.Tensor:
+            ab_rows = [None if a is None else (a[0][rows], a[1][rows]) for a in ab]
+            z = self._decode(part, range(self._first_own, 6), y[rows], _RowsOf(feats, rows), ab_rows)
+            return part.out(z)
+        return per_object_rows(self.parts, obj_index, own)
+
+    def _decode(self, owner: nn.Module, layers: range, y: torch.Tensor, feats, ab) -> torch.Tensor:
+        """Decoder convs ``layers`` of ``owner`` (this extractor or a part): x2 upsampling before
+        convs 2 and 4, each followed by the owner's skip of that resolution if it has one."""
+        for i in layers:
+            if i in (2, 4):
+                y = _upsample(y)
+                skip = owner.skip32 if i == 2 else owner.skip64
+                if skip is not None:
+                    y = y + skip(feats[self._skip_idx[32 if i == 2 else 64]])
+            y = owner.dec[i](y, ab[i])
+        return y
+
+
+def expand_shared_state(shared: dict[str, torch.Tensor], extractor: FeatureExtractor,
+                        prefix: str = "") -> dict[str, torch.Tensor]:
+    """A state dict for ``extractor`` (any ``per_object`` mode) from the state dict of a shared
+    extractor (``per_object='none'``, ``class_head=False``, same widths and objects): every
+    object's own part starts as a copy of the shared layers it replaces (a one-class extractor of
+    'extractor' mode gets the shared class code's row of its object), so the warm-started model
+    computes what the shared one did. Keys outside the extractor (``prefix`` marks those inside,
+    e.g. ``'extractor.'`` in an MRPE state dict) are passed through; raises ValueError naming a
+    key it cannot fill."""
+    out = {k: v for k, v in shared.items() if not k.startswith(prefix)}
+    for key, ref in extractor.state_dict().items():
+        src, rows = key, None
+        if key.startswith("parts."):
+            _, o, rest = key.split(".", 2)
+            src = rest
+            if rest.startswith("embedding.embed."):
+                rows = slice(int(o), int(o) + 1)
+        v = shared.get(prefix + src)
+        if v is not None and rows is not None:
+            v = v[rows]
+        if v is None or v.shape != ref.shape:
+            got = "missing" if v is None else f"shape {tuple(v.shape)}"
+            raise ValueError(f"expand_shared_state: {prefix + key} needs {prefix + src} of shape "
+                             f"{tuple(ref.shape)} from the shared model ({got}); the shared model "
+                             f"must have the same widths, objects and no class_head")
+        out[prefix + key] = v.clone()
+    return out
