@@ -175,6 +175,10 @@ class TrainConfig:
     <out>/snapshots/step_NNNNNN.pt, for learning curves (bench/learning_curve.py); 0: off."""
     resume: bool = True
     """Continue from <out>/last.pt when it exists."""
+    init_from: str = ""
+    """Start from the model weights of this checkpoint (optimiser and schedule fresh; a shared
+    extractor is expanded into the per-object parts of ``model.extractor.per_object``, each a copy
+    of the layers it replaces); ignored when resuming from <out>/last.pt. Empty: random init."""
     progress: bool = True
     """Show a progress bar."""
 
@@ -417,6 +421,59 @@ class Trainer:
         self.step = int(ck["step"])
         self.train_time = float(ck.get("train_time_s", 0.0))
 
+    def updates_done(self) -> int | None:
+        """How many whole steps the weights hold: ``self.step``, or one more when a step has
+        finished its update but the loop has not counted it yet; None when the optimizer has
+        begun an update that the scheduler has not closed (a half-applied step). Read from the
+        optimizer's and the scheduler's own counters (AdamW's per-parameter ``step`` is counted
+        up before that parameter changes)."""
+        n_sched = int(self.sched.last_epoch)
+        n_opt = max((int(st["step"]) for st in self.opt.state.values() if "step" in st), default=0)
+        if n_opt > n_sched or n_sched not in (self.step, self.step + 1):
+            return None
+        return n_sched
+
+    def save_interrupted(self, ck_path: Path, row: dict) -> None:
+        """On Ctrl-C (rank 0): write ``ck_path`` at the steps done, with the log line of that step
+        (``row``, when it is that step's and not logged yet), so that a rerun resumes there and
+        not at the previous ``ckpt_every`` checkpoint. An interrupt inside a weight update
+        keeps the previous checkpoint (the weights are then half a step)."""
+        done = self.updates_done()
+        if done is None:
+            print(f"train: interrupted inside the weight update of step {self.step + 1}; "
+                  f"{ck_path} keeps the last checkpoint", file=sys.stderr, flush=True)
+            return
+        self.step = done
+        for g in self.opt.param_groups:  # the rate of the next step, as the loop would set it
+            g["lr"] = g["initial_lr"] * lr_factor(self.cfg.optim, self.step, self.time_frac())
+        log = self.out / "log.jsonl"
+        if row.get("step") == self.step and _last_logged_step(log) < self.step:
+            _append_jsonl(log, row)
+        save_checkpoint(ck_path, self.state())
+        print(f"train: interrupted at step {self.step}; wrote {ck_path}", file=sys.stderr,
+              flush=True)
+
+    def init_weights(self, path) -> None:
+        """``init_from``: the model weights of checkpoint ``path`` (same objects), a shared
+        extractor expanded into this model's per-object parts (:func:`expand_shared_state`)."""
+        from .model.extractor import expand_shared_state
+
+        ck = load_checkpoint(path, map_location=self.device)
+        if [int(o) for o in ck["obj_ids"]] != [int(o) for o in self.obj_ids]:
+            raise ConfigError(f"key 'init_from': {path} was trained on objects {ck['obj_ids']}, "
+                              f"the config's data has {self.obj_ids}")
+        sd = ck["model"]
+        if any(k.startswith("extractor.parts.") for k in self.model.state_dict()) and \
+                not any(k.startswith("extractor.parts.") for k in sd):
+            try:
+                sd = expand_shared_state(sd, self.model.extractor, prefix="extractor.")
+            except ValueError as e:
+                raise ConfigError(f"key 'init_from': {path}: {e}") from None
+        try:
+            self.model.load_state_dict(sd)
+        except RuntimeError as e:
+            raise ConfigError(f"key 'init_from': {path} does not fit model: {str(e)[:400]}") from None
+
     # -- one step ----------------------------------------------------------------------------
     def train_step(self, batch: dict) -> dict:
         cfg, dev = self.cfg, self.device
@@ -455,11 +512,29 @@ class Trainer:
                     if p.grad is not None:
                         dist.all_reduce(p.grad)
                         p.grad /= self.world
-            if cfg.optim.grad_clip > 0:
-                torch.nn.utils.clip_grad_norm_(self.model.parameters(), cfg.optim.grad_clip)
+            # the norm before clipping (inf: measure only); a dead or exploding part shows here
+            grad_norm = torch.nn.utils.clip_grad_norm_(
+                self.model.parameters(), cfg.optim.grad_clip if cfg.optim.grad_clip > 0 else math.inf)
             self.opt.step()
             self.sched.step()
+        parts["grad_norm"] = float(grad_norm)
+        parts.update(self.frequency_parts(ext if warm else out, target))
         return parts
+
+    def frequency_parts(self, out: dict, target: dict) -> dict:
+        """PE models: the unweighted L_G and L_E of each frequency (``L_G_f0``.., ``L_E_f0``..),
+        comparable across runs whatever ``pe_freq_weights`` or the curriculum weigh."""
+        e = self.cfg.model.extractor
+        if not e.feature.startswith("pe"):
+            return {}
+        from .model.losses import per_frequency_l1
+
+        with torch.no_grad():
+            G, G_gt, m = out["G"], target["G"], target["mask_visib"]
+            lg = per_frequency_l1(G, G_gt, m, e.n_freqs)
+            le = per_frequency_l1(out["E"], (G - G_gt).abs(), m, e.n_freqs)
+        return {**{f"L_G_f{k}": round(float(v), 5) for k, v in enumerate(lg)},
+                **{f"L_E_f{k}": round(float(v), 5) for k, v in enumerate(le)}}
 
     def set_time_lr(self) -> None:
         """With a time budget, the learning rate of the next step from the elapsed share of the
@@ -557,6 +632,8 @@ class Trainer:
             runs.write_identity(self.out, ident)
         if resuming:
             self.load(ck_path)
+        elif cfg.init_from:
+            self.init_weights(cfg.init_from)
         if main_rank:
             save_resolved(cfg, self.out)
             _truncate_log(self.out / "log.jsonl", self.step)
@@ -572,38 +649,46 @@ class Trainer:
             else:
                 bar = tqdm(total=cfg.optim.steps, initial=self.step, desc="train", dynamic_ncols=True)
         last = {}
-        while not self.finished():
-            t0 = self.clock()
-            with self.timer.scope("data"):
-                batch = next(it)
-            parts = self.train_step(batch)
-            self.step += 1
-            dt = self.clock() - t0
-            if self.distributed:  # every rank must stop at the same step
-                t = torch.tensor([dt], dtype=torch.float64)
-                dist.all_reduce(t, op=dist.ReduceOp.MAX)
-                dt = float(t)
-            self.train_time += dt
-            self.set_time_lr()
-            times = self.timer.pop()
-            last = {"step": self.step, "lr": self.opt.param_groups[0]["lr"], "s_per_step": dt,
-                    "train_time_s": self.train_time, **parts, **{f"t_{k}": v for k, v in times.items()}}
+        try:
+            while not self.finished():
+                t0 = self.clock()
+                with self.timer.scope("data"):
+                    batch = next(it)
+                parts = self.train_step(batch)
+                self.step += 1
+                dt = self.clock() - t0
+                if self.distributed:  # every rank must stop at the same step
+                    t = torch.tensor([dt], dtype=torch.float64)
+                    dist.all_reduce(t, op=dist.ReduceOp.MAX)
+                    dt = float(t)
+                self.train_time += dt
+                self.set_time_lr()
+                times = self.timer.pop()
+                last = {"step": self.step, "lr": self.opt.param_groups[0]["lr"], "s_per_step": dt,
+                        "train_time_s": self.train_time, **parts,
+                        **{f"t_{k}": v for k, v in times.items()}}
+                if main_rank:
+                    if bar is not None:
+                        bar.update(1 if cfg.optim.time_budget_min <= 0
+                                   else round(self.train_time) - bar.n)
+                        bar.set_postfix(loss=f"{parts['total']:.3f}", feat=f"{parts['feat']:.3f}",
+                                        cand=f"{parts['pose_candidates']:.3f}",
+                                        ref=f"{parts['pose_refined']:.3f}", s_step=f"{dt:.2f}")
+                    done = self.finished()
+                    if self.step % cfg.log_every == 0 or done:
+                        _append_jsonl(self.out / "log.jsonl", last)
+                    if self.step % cfg.ckpt_every == 0 or done:
+                        save_checkpoint(ck_path, self.state())
+                        _plot(self.out)
+                    if cfg.snapshot_every and self.step % cfg.snapshot_every == 0:
+                        save_checkpoint(self.out / "snapshots" / f"step_{self.step:06d}.pt",
+                                        self.state(weights_only=True))
+        except KeyboardInterrupt:  # Ctrl-C: keep the steps done (cli_call says how to resume)
+            if bar is not None:
+                bar.close()
             if main_rank:
-                if bar is not None:
-                    bar.update(1 if cfg.optim.time_budget_min <= 0
-                               else round(self.train_time) - bar.n)
-                    bar.set_postfix(loss=f"{parts['total']:.3f}", feat=f"{parts['feat']:.3f}",
-                                    cand=f"{parts['pose_candidates']:.3f}",
-                                    ref=f"{parts['pose_refined']:.3f}", s_step=f"{dt:.2f}")
-                done = self.finished()
-                if self.step % cfg.log_every == 0 or done:
-                    _append_jsonl(self.out / "log.jsonl", last)
-                if self.step % cfg.ckpt_every == 0 or done:
-                    save_checkpoint(ck_path, self.state())
-                    _plot(self.out)
-                if cfg.snapshot_every and self.step % cfg.snapshot_every == 0:
-                    save_checkpoint(self.out / "snapshots" / f"step_{self.step:06d}.pt",
-                                    self.state(weights_only=True))
+                self.save_interrupted(ck_path, last)
+            raise
         if bar is not None:
             bar.close()
         if self.distributed:
@@ -616,6 +701,18 @@ def _append_jsonl(path: Path, row: dict) -> None:
         f.write(json.dumps(row) + "\n")
         f.flush()
         os.fsync(f.fileno())
+
+
+def _last_logged_step(path: Path) -> int:
+    """The step of the last line of ``log.jsonl`` (-1: no file or no readable line)."""
+    if not path.exists():
+        return -1
+    for line in reversed(path.read_text().splitlines()):
+        try:
+            return int(json.loads(line)["step"])
+        except (ValueError, KeyError, TypeError):
+            continue
+    return -1
 
 
 def _truncate_log(path: Path, step: int) -> None:

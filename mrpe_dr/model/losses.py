@@ -34,7 +34,7 @@ from ..geometry import grid_loss, symmetric_poses
 from .extractor import FEATURE_SIZE
 
 __all__ = ["LossConfig", "masked_l1", "feature_losses", "feature_loss", "pose_loss", "mrpe_loss",
-           "MRPELoss", "pe_frequency_weights", "pe_channel_weights"]
+           "MRPELoss", "pe_frequency_weights", "pe_channel_weights", "per_frequency_l1"]
 
 
 @dataclass
@@ -121,6 +121,22 @@ def pe_channel_weights(freq_weights: torch.Tensor, dim: int = 3) -> torch.Tensor
     """Per-channel weights (2 dim N,) of a PE image from per-frequency ones (N,), in the channel
     layout of :func:`mrpe_dr.geometry.positional_encoding` (2 dim channels per frequency)."""
     return freq_weights.repeat_interleave(2 * dim)
+
+
+def per_frequency_l1(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor,
+                     n_freqs: int) -> torch.Tensor:
+    """Unweighted masked L1 per PE frequency: (B,C,H,W), (B,C,H,W), (B,1,H,W) -> (n_freqs,).
+
+    The channels are frequency-major (C/N per frequency, the layout of
+    :func:`mrpe_dr.geometry.positional_encoding`); entry k is :func:`masked_l1` over the channels
+    of 2^k, so the mean of the entries is the unweighted L_G whatever ``pe_freq_weights`` says.
+    """
+    B, C = pred.shape[:2]
+    if C % n_freqs:
+        raise ValueError(f"per_frequency_l1: {C} channels are not {n_freqs} frequencies")
+    m = mask.to(pred.dtype)
+    d = (m * (pred - target).abs()).sum(dim=(0, 2, 3)).view(n_freqs, -1).sum(dim=1)
+    return d / (m.sum() * (C // n_freqs)).clamp_min(1.0)
 
 
 def feature_losses(G: torch.Tensor, E: torch.Tensor, mask_visib: torch.Tensor, mask: torch.Tensor,

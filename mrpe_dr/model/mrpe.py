@@ -274,6 +274,9 @@ class MRPEConfig:
     or 'auto' (bf16 where the CPU/GPU runs it in hardware); see mrpe_dr.model.precision."""
     channels_last: bool = False
     """NHWC memory order for the convolutions (faster with oneDNN on CPU); same results."""
+    heads_detach_features: bool = False
+    """The pose heads read F_q detached, so only L_G, L_E, L_M train the extractor (the pose
+    losses train the heads alone); False: the pose losses reach the extractor too (the paper)."""
 
     def validate(self) -> None:
         self.extractor.validate()
@@ -386,6 +389,7 @@ class MRPE(nn.Module):
         obj_index = obj_index.to(device=image.device, dtype=torch.long)
         self.set_compute_device(image.device)
         ext, F_q = self.query(image, obj_index)
+        F_heads = F_q.detach() if self.cfg.heads_detach_features else F_q
 
         # --- multi-reference refinement (batched over B*M) + Algorithm 1
         refs_idx = obj_index.to(refs.R.device)
@@ -397,7 +401,7 @@ class MRPE(nn.Module):
         # sample and reference i, without copying F_q M times nor convolving a reference twice
         rows, r_index = torch.unique(refs_idx, return_inverse=True)
         F_r = refs.features(rows, self.cfg.extractor.feature, self.cfg.extractor.n_freqs).to(image)
-        F_qc = self.multi_head.prepare(F_q)  # one cast for both heads (same precision, format)
+        F_qc = self.multi_head.prepare(F_heads)  # one cast for both heads (same precision, format)
         v_rot, v_xyz = self.multi_head(F_qc, F_r, r_index=r_index)
         v_rot, v_xyz = v_rot.view(B, M, 6), v_xyz.view(B, M, 3)
         R_c, t_c = untangled_update(v_rot, v_xyz, R_r, t_r, K_r, K_q[:, None], S)
@@ -407,7 +411,7 @@ class MRPE(nn.Module):
 
         # --- single-reference refinement (pose detached between iterations)
         obj_ids = refs.obj_ids[refs_idx.cpu()]
-        refined = self.refine(F_q, obj_ids, R_m, t_m, K_q, render_fn, n_iters, F_qc) if n_iters else []
+        refined = self.refine(F_heads, obj_ids, R_m, t_m, K_q, render_fn, n_iters, F_qc) if n_iters else []
         R_cur, t_cur = refined[-1] if refined else (R_m, t_m)
 
         out = dict(ext)

@@ -172,3 +172,19 @@ def test_loss_config_refuses_bad_frequency_weights():
         LossConfig(pe_curriculum=1.5).validate()
     with pytest.raises(ValueError, match="pe_freq_weights"):
         LossConfig(pe_freq_weights=(0.0, 0.0)).validate()
+
+
+def test_per_frequency_l1_means_to_the_unweighted_masked_l1():
+    from mrpe_dr.model.losses import masked_l1, per_frequency_l1
+
+    torch.manual_seed(0)
+    pred, gt = torch.rand(2, 12, 4, 4), torch.rand(2, 12, 4, 4)
+    mask = (torch.rand(2, 1, 4, 4) > 0.5).float()
+    f = per_frequency_l1(pred, gt, mask, 2)
+    assert f.shape == (2,)
+    assert torch.allclose(f.mean(), masked_l1(pred, gt, mask))
+    # entry k only sees the channels of 2^k
+    assert torch.allclose(f[1], masked_l1(pred[:, 6:], gt[:, 6:], mask))
+    pred2 = pred.clone()
+    pred2[:, :6] = gt[:, :6]
+    assert float(per_frequency_l1(pred2, gt, mask, 2)[0]) == 0.0

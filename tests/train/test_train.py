@@ -173,3 +173,49 @@ def test_dataset_crop_matches_render_at_crop_K(train_ds, train, tmp_path):
     # the input-size mask is the same crop at twice the resolution
     down = torch.nn.functional.avg_pool2d(b["mask_visib_in"], 2)
     assert ((down > 0.5).float() - b["mask_visib"]).abs().mean() < 0.02
+
+
+def test_log_has_grad_norm_and_unweighted_frequency_losses(train_ds, train_refs, tmp_path):
+    import json
+
+    cfg = _cfg(train_ds, train_refs, tmp_path / "run", [
+        "optim.steps=2", "optim.batch_size=2", "log_every=1", "loss.pe_freq_weights=[1,0,0]"])
+    Trainer(cfg).run()
+    rows = [json.loads(line) for line in (tmp_path / "run" / "log.jsonl").read_text().splitlines()]
+    for r in rows:
+        assert r["grad_norm"] > 0 and all(f"L_G_f{k}" in r and f"L_E_f{k}" in r for k in range(3))
+        # the logged L_G is weighted (2^0 alone), the frequency columns are not
+        assert abs(r["L_G"] - r["L_G_f0"]) < 1e-4
+        assert r["L_G_f2"] > 0
+
+
+def test_init_from_a_shared_run_expands_into_per_object_parts(train_ds, train_refs, tmp_path):
+    from mrpe_dr.config import ConfigError
+
+    base = ["optim.steps=1", "optim.batch_size=2", "ckpt_every=1"]
+    shared = Trainer(_cfg(train_ds, train_refs, tmp_path / "shared", base))
+    shared.run()
+    warm = Trainer(_cfg(train_ds, train_refs, tmp_path / "tail", base + [
+        "model.extractor.per_object=tail", f"init_from={tmp_path / 'shared' / 'last.pt'}"]))
+    warm.init_weights(tmp_path / "shared" / "last.pt")
+    sd, ref = warm.model.state_dict(), shared.model.state_dict()
+    for o in range(len(warm.obj_ids)):
+        assert torch.equal(sd[f"extractor.parts.{o}.out.weight"], ref["extractor.out.weight"])
+    heads = [k for k in ref if k.startswith(("multi_head.", "single_head."))]
+    assert heads and all(torch.equal(sd[k], ref[k]) for k in heads)
+    wrong = Trainer(_cfg(train_ds, train_refs, tmp_path / "wide", base + [
+        "model.extractor.decoder_widths=[16,16,16,16,16,24]"]))
+    with pytest.raises(ConfigError, match="init_from"):
+        wrong.init_weights(tmp_path / "shared" / "last.pt")
+
+
+def test_heads_detach_features_keeps_pose_losses_off_the_extractor(train_ds, train_refs, tmp_path):
+    cfg = _cfg(train_ds, train_refs, tmp_path / "run", [
+        "optim.steps=1", "optim.batch_size=2", "model.heads_detach_features=true"])
+    tr = Trainer(cfg)
+    batch = next(iter(tr.loader(0)))
+    out = tr.model(batch["image"], batch["obj_index"], batch["K"], tr.refs, render_fn=tr.render)
+    pose = out["R_c"].sum() + out["t_c"].sum() + sum(R.sum() + t.sum() for R, t in out["refined"])
+    pose.backward()
+    assert all(p.grad is None for p in tr.model.extractor.parameters())
+    assert any(p.grad is not None for p in tr.model.multi_head.parameters())
