@@ -29,6 +29,10 @@ jitter), run through the extractor, and compared with the ground truth rendered 
   the frequencies predicted with a small amplitude;
 * ``pe_l1`` (PE models, 'pe' and 'pe_ray'): the masked L1 of ``G_q`` against ``gamma_N(x)`` per frequency
   ``2^0..2^(N-1)``, beside ``pe_l1_zero``, that of predicting 0 (the scale of "nothing learnt");
+* ``class_code``: the class code's live dimensions per class, its positive MLP units, the spread
+  of AdaIN's alpha / beta over the classes per layer (:func:`mrpe_dr.model.diagnostics.class_code_stats`);
+  ``dead_decoder_channels``: per object and decoder layer, the channels whose largest activation
+  over all the object's crops is 0 (:class:`~mrpe_dr.model.diagnostics.DecoderActivity`);
 * ``iou_visib`` / ``iou_amodal``: IoU of the predicted masks (> 0.5) with the ground truth;
 * ``rgb_l1`` ('rgb' models, which have no coordinates: the coordinate errors are NaN): the masked
   L1 of ``G_q`` against ``2 color - 1``.
@@ -157,6 +161,9 @@ def evaluate_features(checkpoint, dataset, split: str = "test", scene_ids=None,
     pics: dict[int, list] = {o: [] for o in obj_ids}
     N = ecfg.n_freqs
     is_pe = ecfg.feature.startswith("pe")
+    from .model.diagnostics import DecoderActivity, class_code_stats
+
+    activity = DecoderActivity(model.extractor)
     it = range(0, len(idx), batch)
     if progress:
         from tqdm import tqdm
@@ -164,6 +171,7 @@ def evaluate_features(checkpoint, dataset, split: str = "test", scene_ids=None,
     for start in it:
         b = collate([ds[i] for i in idx[start:start + batch]])
         gt = renderer.render(b["obj_id"], b["R"], b["t"], b["K"], 64, 64)
+        activity.set_batch(b["obj_index"])
         with torch.no_grad():
             ext = model.extractor(b["image"], b["obj_index"])
         modal = b["mask_visib"] * gt["mask"]
@@ -252,10 +260,14 @@ def evaluate_features(checkpoint, dataset, split: str = "test", scene_ids=None,
         vals = [np.asarray(per_obj[o][key]) for o in per_obj]
         allv[key] = np.round(np.mean(vals, axis=0), 4).tolist() if vals[0].ndim else round(float(np.mean(vals)), 3)
     allv["n"] = sum(per_obj[o]["n"] for o in per_obj)
+    dead = activity.dead_channels()
+    activity.close()
     report = {"checkpoint": str(checkpoint), "step": int(ck.get("step", -1)), "dataset": str(dataset),
               "split": split, "scene_ids": list(scene_ids) if scene_ids else None,
               "feature": ecfg.feature, "n_freqs": N, "min_amplitude": min_amplitude, "all": allv,
-              "per_object": per_obj}
+              "per_object": per_obj, "per_object_mode": ecfg.per_object,
+              "class_code": class_code_stats(model.extractor),
+              "dead_decoder_channels": {str(obj_ids[c]): d for c, d in dead.items()}}
     tiles = [t for o in obj_ids for t in pics[o]]
     picture = contact_sheet(tiles, cols=2) if tiles else None
     return report, picture
@@ -283,7 +295,50 @@ def format_report(rep: dict) -> str:
                   f"{a['coord_err_rel_gated']:.1f}"]
     if "rgb_l1" in rep["all"]:
         lines += ["", f"RGB feature (no coordinates): L1 of G_q against 2 colour - 1: {rep['all']['rgb_l1']:.3f}"]
+    lines += _per_object_lines(rep)
     return "\n".join(lines)
+
+
+def _per_object_lines(rep: dict) -> list[str]:
+    """Per object: PE L1 per frequency, coordinate error coarse (2^0 alone) / gated / full, the
+    class code's live dimensions and the decoder channels dead for the object."""
+    a = rep["all"]
+    code, dead = rep.get("class_code") or {}, rep.get("dead_decoder_channels") or {}
+    if "pe_l1" not in a and not code and not dead:
+        return []
+    head = "| object |"
+    if "pe_l1" in a:
+        head += " PE L1 2^0.. (predicting 0) |"
+    if "coord_err_rel_by_k" in a:
+        head += " coord err coarse / gated / full (% d) |"
+    if code:
+        head += f" live code dims (of {code['code_dims']}) |"
+    if dead:
+        head += " dead decoder channels |"
+    lines = ["", f"per object ({rep.get('per_object_mode', 'none')} per-object capacity):", "",
+             head, "|" + "---|" * (head.count("|") - 1)]
+    objs = list(rep["per_object"])
+    for j, o in enumerate(objs):
+        r = rep["per_object"][o]
+        row = f"| {o} |"
+        if "pe_l1" in a:
+            row += (" " + " / ".join(f"{x:.3f}" for x in r["pe_l1"]) + " ("
+                    + " / ".join(f"{x:.2f}" for x in r["pe_l1_zero"]) + ") |")
+        if "coord_err_rel_by_k" in a:
+            row += (f" {r['coord_err_rel_by_k'][0]:.1f} / {r['coord_err_rel_gated']:.1f} / "
+                    f"{r['coord_err_rel']:.1f} |")
+        if code:
+            c = code["live_code_dims"]
+            row += f" {c[j] if j < len(c) else '-'} |"
+        if dead:
+            d = dead.get(o)
+            row += f" {d['total']} of {d['channels']} |" if d else " - |"
+        lines.append(row)
+    if code:
+        lines += ["", "class code (" + code["code"] + "): spread of alpha / beta over the classes per "
+                  "AdaIN layer: " + ", ".join(f"{x:.3f}/{y:.3f}" for x, y in
+                                              zip(code["alpha_spread"], code["beta_spread"]))]
+    return lines
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -113,7 +113,16 @@ def test_untrained_checkpoint_end_to_end(tiny_ds, tiny_ckpt, tmp_path, capsys):
     assert rep["all"]["coord_err_rel"] > 10.0
     assert len(rep["all"]["pe_l1"]) == 3
     assert (out / "features.png").exists() and (out / "features.md").exists()
-    assert "coord err (mm)" in capsys.readouterr().out
+    text = capsys.readouterr().out
+    assert "coord err (mm)" in text
+    # issue 28's diagnostics: per object and frequency, the class code, dead decoder channels
+    assert "coord err coarse / gated / full" in text and "live code dims" in text
+    code = rep["class_code"]
+    n_obj = len(rep["per_object"])
+    assert len(code["live_code_dims"]) >= n_obj and len(code["alpha_spread"]) == 6
+    for o, d in rep["dead_decoder_channels"].items():
+        assert o in rep["per_object"] and 0 <= d["total"] <= d["channels"]
+        assert d["total"] == sum(v for k, v in d.items() if k.startswith("dec."))
     # a scene that does not exist: a clear error, exit 2
     assert ef.main(["--checkpoint", str(tiny_ckpt), "--dataset", tiny_ds["root"],
                     "--scene-ids", "7", "--out", str(out)]) == 2

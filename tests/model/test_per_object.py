@@ -138,3 +138,29 @@ def test_old_checkpoints_load_with_the_relu_code(tmp_path):
           "obj_ids": [1, 2], "n_freqs": 5}
     torch.save(ck, tmp_path / "old.pt")
     assert load_checkpoint(tmp_path / "old.pt")["model_config"]["extractor"]["class_code"] == "relu"
+
+
+def test_decoder_activity_finds_a_channel_dead_for_one_class():
+    from mrpe_dr.model.diagnostics import DecoderActivity, class_code_stats
+
+    x, oi = torch.rand(4, 3, 128, 128), torch.tensor([0, 1, 0, 1])
+    for mode in ("none", "tail"):
+        m = _net(mode, n=2).eval()
+        layer = m.dec[5] if mode == "none" else m.parts[1].dec[5]
+
+        def kill(_m, _inp, y):  # channel 3 is 0 on the rows of class 1 (all rows of part 1)
+            y = y.clone()
+            rows = (oi == 1) if mode == "none" else slice(None)
+            y[rows, 3] = 0.0
+            return y
+        layer.register_forward_hook(kill)  # before DecoderActivity's hooks: they see its output
+        act = DecoderActivity(m)
+        act.set_batch(oi)
+        with torch.no_grad():
+            m(x, oi)
+        dead = act.dead_channels()
+        act.close()
+        assert dead[1]["dec.5"] == dead[0]["dec.5"] + 1, (mode, dead)
+        assert dead[1]["total"] == sum(v for k, v in dead[1].items() if k.startswith("dec."))
+        stats = class_code_stats(m)
+        assert stats["live_code_dims"] == [8, 8] and len(stats["alpha_spread"]) == 6
