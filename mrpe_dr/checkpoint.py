@@ -10,6 +10,8 @@ A checkpoint is a ``torch.save`` dict:
 * ``step``; and for resuming: ``optimizer``, ``scheduler``.
 
 Writes are atomic (temp file + ``os.replace``): a killed job leaves the previous checkpoint.
+Loading refuses weights with NaN or inf (:func:`check_finite`): a diverged run's checkpoint is
+an error naming the file and the tensor, not wrong poses or a failure deep in the estimator.
 """
 
 from __future__ import annotations
@@ -22,7 +24,7 @@ import torch
 from .config import from_dict
 
 __all__ = ["save_checkpoint", "load_checkpoint", "build_model", "CheckpointError",
-           "check_objects"]
+           "check_objects", "check_finite", "first_non_finite"]
 
 
 class CheckpointError(ValueError):
@@ -38,7 +40,32 @@ def save_checkpoint(path, state: dict) -> Path:
     return path
 
 
+def first_non_finite(state: dict) -> str | None:
+    """Key of the first floating-point tensor of ``state`` (a state dict: key -> tensor) that
+    holds a NaN or an inf; None when every one is finite (other entries are not looked at)."""
+    for k, v in state.items():
+        if torch.is_tensor(v) and v.is_floating_point() and not bool(torch.isfinite(v).all()):
+            return str(k)
+    return None
+
+
+def check_finite(state: dict, path, what: str = "checkpoint") -> None:
+    """Refuse weights with a NaN or an inf: a :class:`CheckpointError` naming ``path`` and the
+    first bad tensor of ``state`` (a state dict). For every loader of weights."""
+    bad = first_non_finite(state)
+    if bad is not None:
+        v = state[bad]
+        n = int((~torch.isfinite(v)).sum())
+        raise CheckpointError(
+            f"{what} {path}: weight '{bad}' has {n} non-finite value(s) (NaN or inf) of "
+            f"{v.numel()}; the run that wrote it diverged. Use an earlier checkpoint (e.g. "
+            f"snapshots/) or train again (resume=false)")
+
+
 def load_checkpoint(path, map_location="cpu") -> dict:
+    """An mrpe_dr checkpoint (see the module docstring) with ``_path`` added; a
+    :class:`CheckpointError` naming the file when it is missing, unreadable, not an mrpe_dr
+    checkpoint, or its weights are not finite."""
     path = Path(path)
     if not path.is_file():
         raise CheckpointError(f"checkpoint {path} does not exist")
@@ -49,6 +76,10 @@ def load_checkpoint(path, map_location="cpu") -> dict:
     for k in ("model", "model_config", "obj_ids", "n_freqs"):
         if k not in ck:
             raise CheckpointError(f"checkpoint {path}: missing field '{k}' (not an mrpe_dr checkpoint?)")
+    if not isinstance(ck["model"], dict):
+        raise CheckpointError(f"checkpoint {path}: field 'model' is a {type(ck['model']).__name__}, "
+                              f"not a state dict (not an mrpe_dr checkpoint?)")
+    check_finite(ck["model"], path)
     ck["_path"] = str(path)
     head = ck["model_config"].get("head") if isinstance(ck["model_config"], dict) else None
     if isinstance(head, dict) and "fc_activation" not in head:

@@ -1,18 +1,24 @@
 """`just demo`: the whole product on the embedded procedural objects, on a laptop CPU.
 
-    python -m mrpe_dr.demo [--data data/demo] [--out runs/demo] [--train-steps N]
+    python -m mrpe_dr.demo [--data data/demo] [--out runs/demo]
+                           [--train-minutes M | --train-steps N]
 
 1. ``synth``: a BOP dataset of the procedural objects (``configs/demo/synth.yaml``: train_pbr +
    an LM-like and an LM-O-like test scene, 640x480, Mitsuba path tracer);
 2. ``render-refs``: M=4 offline references per object (FPS over the training rotations);
-3. ``train``: the CPU default network with the demo schedule (``configs/demo/train.yaml``);
+3. ``train``: the CPU default network with the demo schedule (``configs/demo/train.yaml``): a
+   budget of 15 minutes of training (``optim.time_budget_min``; the cosine runs over that time,
+   so the demo fits in ~30 minutes on a slow CPU as on a fast one, a fast one just does more
+   steps), ``optim.steps`` an upper bound; ``--train-minutes M`` changes the budget,
+   ``--train-steps N`` trains exactly N steps on the step schedule instead;
 4. ``eval``: MRPE and the PnP baseline on the LM-like scene and on the LM-O-like scene, with
    ground-truth boxes;
 5. prints the metrics table and where ``report.md`` and the overlay pictures are.
 
-Every stage resumes: rerunning the demo after an interruption continues where it stopped (the
-synthesizer skips finished images, references are reused when up to date, training resumes from
-its last checkpoint, evaluation skips finished images).
+Every stage resumes: rerunning the demo after an interruption (Ctrl-C: exit status 130)
+continues where it stopped (the synthesizer skips finished images, references are reused when up
+to date, training resumes from the checkpoint it writes when interrupted, evaluation skips
+finished images).
 """
 
 from __future__ import annotations
@@ -23,7 +29,11 @@ import sys
 import time
 from pathlib import Path
 
-__all__ = ["eval_argv", "main"]
+__all__ = ["eval_argv", "train_argv", "main", "INTERRUPTED"]
+
+INTERRUPTED = (130, -2)
+"""Exit statuses of a stage stopped by Ctrl-C: 130 (the programs' own, ``cli_call``) and -2 (a
+child process killed by SIGINT, as ``subprocess`` reports it)."""
 
 
 def eval_argv(dataset, checkpoint, out, scene: int, *extra: str, vsd: bool = False,
@@ -37,10 +47,33 @@ def eval_argv(dataset, checkpoint, out, scene: int, *extra: str, vsd: bool = Fal
             f"vsd={'true' if vsd else 'false'}", *extra]
 
 
+def train_argv(config, data, out, steps: int = 0, minutes: float = 0.0) -> list[str]:
+    """Arguments of ``python -m mrpe_dr.train`` for the demo: the config's time budget, or
+    ``minutes`` of budget (``steps`` stays the config's upper bound), or exactly ``steps`` steps
+    on the step schedule (the time budget off)."""
+    argv = ["--config", str(config), f"out={Path(out) / 'train'}", f"data.dataset={data}",
+            f"data.refs={Path(out) / 'refs'}"]
+    if steps:
+        argv += [f"optim.steps={int(steps)}", "optim.time_budget_min=0"]
+    elif minutes:
+        argv += [f"optim.time_budget_min={float(minutes)}"]
+    return argv
+
+
 def _stage(name: str, fn, argv: list[str]) -> float:
+    """Run one stage ``fn(argv) -> exit status``; returns its wall time (s). A failure ends the
+    demo with a message; Ctrl-C (KeyboardInterrupt, or a status in :data:`INTERRUPTED`) ends it
+    with status 130 and says that rerunning resumes."""
     print(f"\n=== {name}: {' '.join(argv)}", flush=True)
     t0 = time.time()
-    rc = fn(argv)
+    try:
+        rc = fn(argv)
+    except KeyboardInterrupt:
+        rc = INTERRUPTED[0]
+    if rc in INTERRUPTED:
+        print(f"\ndemo: stage '{name}' was interrupted; rerun `just demo` (same arguments) to "
+              f"resume from there (finished work is kept)", file=sys.stderr, flush=True)
+        raise SystemExit(130)
     if rc:
         raise SystemExit(f"demo: stage '{name}' failed (exit code {rc}); fix the error above and "
                          f"rerun `just demo` to continue from here")
@@ -64,9 +97,15 @@ def main(argv=None) -> int:
     ap.add_argument("--out", default="runs/demo", help="refs, checkpoint and reports (default runs/demo)")
     ap.add_argument("--synth-config", default="configs/demo/synth.yaml")
     ap.add_argument("--train-config", default="configs/demo/train.yaml")
-    ap.add_argument("--train-steps", type=int, default=0, help="override the demo's training steps")
+    budget = ap.add_mutually_exclusive_group()
+    budget.add_argument("--train-minutes", type=float, default=0.0,
+                        help="training budget in minutes (default: the config's, 15)")
+    budget.add_argument("--train-steps", type=int, default=0,
+                        help="train exactly this many steps instead (step schedule, no budget)")
     ap.add_argument("--vsd", action="store_true", help="also compute AR_VSD (slower)")
     a = ap.parse_args(argv)
+    if a.train_steps < 0 or a.train_minutes < 0:
+        ap.error("--train-steps and --train-minutes must be positive")
 
     from . import eval as ev
     from . import train
@@ -78,8 +117,7 @@ def main(argv=None) -> int:
     times["synth"] = _stage("synth", synth_main, ["--config", a.synth_config, f"out_dir={data}"])
     times["refs"] = _stage("render-refs", refs_main, ["--config", "configs/refs.yaml", f"dataset={data}",
                                                        f"out={out / 'refs'}"])
-    tr = ["--config", a.train_config, f"out={out / 'train'}", f"data.dataset={data}",
-          f"data.refs={out / 'refs'}"] + ([f"optim.steps={a.train_steps}"] if a.train_steps else [])
+    tr = train_argv(a.train_config, data, out, a.train_steps, a.train_minutes)
     times["train"] = _stage("train", train.main, tr)
     ckpt = out / "train" / "last.pt"
     runs = [("MRPE, LM-like", "eval_lm", 1, []),

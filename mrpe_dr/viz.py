@@ -14,7 +14,8 @@ import numpy as np
 
 from .fsio import atomic_write_bytes
 
-__all__ = ["save_png", "plot_curves", "draw_mask_contour", "contact_sheet", "put_label", "PALETTE"]
+__all__ = ["save_png", "plot_curves", "draw_mask_contour", "contact_sheet", "put_label", "text_mask",
+           "PALETTE"]
 
 PALETTE = np.array([[230, 25, 75], [60, 180, 75], [255, 225, 25], [0, 130, 200], [245, 130, 48],
                     [145, 30, 180], [70, 240, 240], [240, 50, 230], [210, 245, 60], [250, 190, 212],
@@ -32,10 +33,35 @@ def save_png(path, rgb: np.ndarray) -> Path:
     return atomic_write_bytes(path, buf.tobytes())
 
 
+def text_mask(text: str, org=(3, 12), shape=(16, 64), scale: float = 0.4) -> np.ndarray:
+    """Coverage (H, W) float32 in [0, 1] of ``text`` drawn once, 1 px strokes, antialiased, with
+    its baseline starting at ``org`` (x, y) in an image of ``shape`` (H, W)."""
+    m = np.zeros(shape[:2], np.uint8)
+    cv2.putText(m, text, (int(org[0]), int(org[1])), cv2.FONT_HERSHEY_SIMPLEX, scale, 255, 1,
+                cv2.LINE_AA)
+    return m.astype(np.float32) / 255.0
+
+
 def put_label(img: np.ndarray, text: str, org=(3, 12), color=(255, 255, 255), scale: float = 0.4):
-    """Draw text with a dark outline (in place)."""
-    cv2.putText(img, text, org, cv2.FONT_HERSHEY_SIMPLEX, scale, (0, 0, 0), 3, cv2.LINE_AA)
-    cv2.putText(img, text, org, cv2.FONT_HERSHEY_SIMPLEX, scale, color, 1, cv2.LINE_AA)
+    """Draw ``text`` legibly on an RGB (H, W, 3) or grey (H, W) uint8 image, in place (a view of
+    a bigger image too): the glyphs of one draw, in ``color``, on a 1 px dark halo of the same
+    glyphs. (Not a second, thicker ``cv2.putText``: its glyph advance grows with the thickness,
+    so the outline drifts right along the string and the label reads as two.)"""
+    (tw, th), base = cv2.getTextSize(text, cv2.FONT_HERSHEY_SIMPLEX, scale, 1)
+    x0, y0 = max(0, int(org[0]) - 2), max(0, int(org[1]) - th - 2)
+    x1, y1 = min(img.shape[1], int(org[0]) + tw + 3), min(img.shape[0], int(org[1]) + base + 3)
+    if x1 <= x0 or y1 <= y0:
+        return img
+    ink = text_mask(text, (int(org[0]) - x0, int(org[1]) - y0), (y1 - y0, x1 - x0), scale)
+    halo = cv2.dilate(ink, np.ones((3, 3), np.uint8))
+    if img.ndim == 3:
+        ink, halo = ink[..., None], halo[..., None]
+        col = np.asarray(color, np.float32)[: img.shape[2]]
+    else:
+        col = np.float32(np.mean(color))
+    roi = img[y0:y1, x0:x1].astype(np.float32) * (1.0 - halo)  # dark halo
+    roi = roi * (1.0 - ink) + col * ink
+    img[y0:y1, x0:x1] = np.clip(np.rint(roi), 0, 255).astype(img.dtype)
     return img
 
 

@@ -1,4 +1,6 @@
-# `just demo` training: the CPU default network and schedule, shortened to ~15 min on 2 cores.
+# `just demo` training: the CPU default network and schedule, shortened to a budget of 15 minutes
+# of training on 2 cores on any CPU (the cosine runs over the time; a bf16 AMX Xeon does ~1600
+# steps in it, an AVX2-only fp32 CPU ~700). `just demo --train-steps N`: exactly N steps instead.
 out: runs/demo/train
 data:
   dataset: data/demo
@@ -17,7 +19,8 @@ model:
   channels_last: true
 optim:
   lr: 1.0e-3                # learning-speed harness: better G_q than 4e-4 at equal time
-  steps: 1600
+  time_budget_min: 15       # minutes of step wall time, kept across resumes
+  steps: 1600               # upper bound (a CPU faster than ~0.56 s/step stops here)
   batch_size: 16
   warmup_steps: 50
 aug:
