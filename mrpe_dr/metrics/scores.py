@@ -45,7 +45,8 @@ Units: mm (poses, points, diameters, depth); px for MSPD.
 
 from __future__ import annotations
 
-from typing import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import Callable, Mapping, NamedTuple, Sequence
 
 import numpy as np
 
@@ -73,8 +74,6 @@ BOP19_VSD_CORRECT_THS = [float(x) for x in np.arange(0.05, 0.51, 0.05)]
 BOP19_MSSD_THS = [float(x) for x in np.arange(0.05, 0.51, 0.05)]
 BOP19_MSPD_THS = [float(x) for x in np.arange(5, 51, 5)]
 ADD_S_THS = (0.02, 0.05, 0.1)
-
-ERROR_TYPES = ("vsd", "mssd", "mspd", "ad", "add", "adi", "re", "te")
 
 
 # --------------------------------------------------------------------------------------------
@@ -201,6 +200,161 @@ def gt_valid_mask(im_gts: Sequence[Mapping], im_targets: Mapping[int, Mapping], 
 # --------------------------------------------------------------------------------------------
 # Errors (eval_calc_errors.py).
 # --------------------------------------------------------------------------------------------
+class _Pair(NamedTuple):
+    """One pre-selected estimate and one GT instance of the same object (mm)."""
+
+    R_e: np.ndarray  # (3, 3)
+    t_e: np.ndarray  # (3, 1)
+    R_g: np.ndarray  # (3, 3)
+    t_g: np.ndarray  # (3, 1)
+    gt_id: int  # the GT's index in its image (the key of the VSD GT-rendering cache)
+
+
+@dataclass
+class _Image:
+    """The per-image state of :func:`calc_errors`: only one image's depth and GT renderings are
+    held at a time."""
+
+    key: tuple[int, int]  # (scene_id, im_id)
+    depth: np.ndarray | None = None  # (H, W) test depth in mm, loaded on the first VSD target
+    gt_depths: dict = field(default_factory=dict)  # {gt_id: (H, W) rendered GT depth, mm}
+
+
+@dataclass
+class _Target:
+    """What the error functions need of one target's object and camera."""
+
+    obj_id: int
+    diameter: float  # mm
+    pts: np.ndarray | None  # (N, 3) model points, mm
+    syms: list | None  # [{'R' (3, 3), 't' (3, 1)}]; the identity alone for MSSD / MSPD if none
+    symmetric: bool  # 'ad': ADI if True, else ADD
+    K: np.ndarray | None  # (3, 3); MSPD and VSD only
+    image: _Image  # the target's image (VSD: its depth and the GT renderings)
+    render_depth: Callable | None  # VSD: render_depth(obj_id, R, t_mm, K, H, W) -> (H, W) mm
+    vsd_delta: float  # mm
+    vsd_taus: Sequence[float]
+    vsd_normalized_by_diameter: bool
+
+    def spheres_overlap(self, p: _Pair) -> bool:
+        """The bounding spheres of estimate and GT overlap: ``||t_e - t_g|| < diameter``."""
+        return float(np.linalg.norm(p.t_e - p.t_g)) < self.diameter
+
+
+def _error_vsd(p: _Pair, c: _Target) -> list:
+    """VSD per tau; 1 for every tau when the sphere projections (radius d / 2) do not overlap.
+    The GT rendering is cached per image (``c.image.gt_depths``)."""
+    if not misc.overlapping_sphere_projections(0.5 * c.diameter, p.t_e.squeeze(), p.t_g.squeeze()):
+        return [1.0] * len(c.vsd_taus)
+    depth_test = c.image.depth
+    H, W = depth_test.shape
+    if p.gt_id not in c.image.gt_depths:
+        c.image.gt_depths[p.gt_id] = np.asarray(
+            c.render_depth(c.obj_id, p.R_g, p.t_g, c.K, H, W), dtype=np.float64
+        )
+    return pose_error.vsd(
+        p.R_e, p.t_e, p.R_g, p.t_g, depth_test, c.K, c.vsd_delta, c.vsd_taus,
+        c.vsd_normalized_by_diameter, c.diameter,
+        lambda R, t, K_: c.render_depth(c.obj_id, R, t, K_, H, W),
+        cost_type="step", depth_gt=c.image.gt_depths[p.gt_id],
+    )  # fmt: skip
+
+
+def _error_mssd(p: _Pair, c: _Target) -> list:
+    """[MSSD] in mm; [inf] when the bounding spheres do not overlap."""
+    if not c.spheres_overlap(p):
+        return [np.inf]
+    return [pose_error.mssd(p.R_e, p.t_e, p.R_g, p.t_g, c.pts, c.syms)]
+
+
+def _error_mspd(p: _Pair, c: _Target) -> list:
+    """[MSPD] in px (no shortcut)."""
+    return [pose_error.mspd(p.R_e, p.t_e, p.R_g, p.t_g, c.K, c.pts, c.syms)]
+
+
+def _error_add(p: _Pair, c: _Target) -> list:
+    """[ADD] in mm; [inf] when the bounding spheres do not overlap."""
+    if not c.spheres_overlap(p):
+        return [np.inf]
+    return [pose_error.add(p.R_e, p.t_e, p.R_g, p.t_g, c.pts)]
+
+
+def _error_adi(p: _Pair, c: _Target) -> list:
+    """[ADI] in mm; [inf] when the bounding spheres do not overlap."""
+    if not c.spheres_overlap(p):
+        return [np.inf]
+    return [pose_error.adi(p.R_e, p.t_e, p.R_g, p.t_g, c.pts)]
+
+
+def _error_ad(p: _Pair, c: _Target) -> list:
+    """ADD(-S): :func:`_error_adi` for a ``symmetric`` model, else :func:`_error_add`."""
+    return _error_adi(p, c) if c.symmetric else _error_add(p, c)
+
+
+def _error_re(p: _Pair, c: _Target) -> list:
+    """[rotation error] in deg."""
+    return [pose_error.re(p.R_e, p.R_g)]
+
+
+def _error_te(p: _Pair, c: _Target) -> list:
+    """[translation error] in mm."""
+    return [pose_error.te(p.t_e, p.t_g)]
+
+
+# One function per error type, ``fn(pair, target) -> [e, ...]`` (raw, not normalized).
+_ERROR_FNS: dict[str, Callable[[_Pair, _Target], list]] = {
+    "vsd": _error_vsd,
+    "mssd": _error_mssd,
+    "mspd": _error_mspd,
+    "ad": _error_ad,
+    "add": _error_add,
+    "adi": _error_adi,
+    "re": _error_re,
+    "te": _error_te,
+}
+ERROR_TYPES = tuple(_ERROR_FNS)
+
+
+def _target_inputs(error_type: str, key: tuple, models: Mapping, cameras, image: _Image,
+                   **vsd) -> _Target:  # fmt: skip
+    """The :class:`_Target` of ``key`` = (scene_id, im_id, obj_id); for VSD, loads the depth of
+    ``image`` on its first target. ``vsd``: ``render_depth`` and the ``vsd_*`` settings."""
+    scene_id, im_id, obj_id = key
+    if obj_id not in models:
+        raise ValueError(f"no model for obj_id {obj_id}")
+    model = models[obj_id]
+    diameter = float(model["diameter"])
+    syms = model.get("syms")
+    if error_type in ("mssd", "mspd") and not syms:
+        syms = [{"R": np.eye(3), "t": np.zeros((3, 1))}]
+    K = None
+    if error_type in ("mspd", "vsd"):
+        K, depth_src = _camera(cameras, scene_id, im_id)
+    if error_type == "vsd":
+        if depth_src is None:
+            raise ValueError(f"VSD: no depth image for (scene {scene_id}, im {im_id})")
+        if image.depth is None:
+            image.depth = _load_depth(depth_src)
+    symmetric = bool(model.get("symmetric", False))
+    return _Target(obj_id, diameter, model.get("pts"), syms, symmetric, K, image, **vsd)
+
+
+def _estimate_errors(fn: Callable, est: Mapping, im_gts: Sequence[Mapping], target: _Target):
+    """``fn``'s errors of one estimate w.r.t. every GT of the target's object in its image:
+    ``({gt_id: [e, ...]}, {gt_id: visib_fract})``."""
+    R_e = misc.as_rotation(est["R"])
+    t_e = misc.as_translation(est["t"])
+    errs: dict[int, list[float]] = {}
+    visibs: dict[int, float] = {}
+    for gt_id, gt in enumerate(im_gts):
+        if int(gt["obj_id"]) != target.obj_id:
+            continue
+        pair = _Pair(R_e, t_e, misc.as_rotation(gt["R"]), misc.as_translation(gt["t"]), gt_id)
+        errs[gt_id] = [float(x) for x in fn(pair, target)]
+        visibs[gt_id] = _visib_fract(gt)
+    return errs, visibs
+
+
 def calc_errors(
     error_type: str,
     targets: Sequence[Mapping],
@@ -231,91 +385,24 @@ def calc_errors(
         raise ValueError("VSD needs render_depth(obj_id, R, t_mm, K, H, W)")
     if preselected is None:
         preselected = preselect_estimates(estimates, targets, n_top)
+    fn = _ERROR_FNS[error_type]
+    vsd = dict(render_depth=render_depth, vsd_delta=vsd_delta, vsd_taus=vsd_taus,
+               vsd_normalized_by_diameter=vsd_normalized_by_diameter)  # fmt: skip
 
     out: dict[tuple, list[dict]] = {}
-    # Targets are processed image by image, so that the depth image and the GT renderings of
-    # only one image are held at a time.
-    current_im = None
-    depth_test_im = None
-    gt_render_cache: dict = {}
+    image = None  # targets are processed image by image (see _Image)
     for tgt in sorted(targets, key=_key):
         key = _key(tgt)
-        scene_id, im_id, obj_id = key
         ests = preselected.get(key, [])
         out[key] = []
         if not ests:
             continue
-        if (scene_id, im_id) != current_im:
-            current_im = (scene_id, im_id)
-            depth_test_im = None
-            gt_render_cache = {}
-        im_gts = _image_gts(gts, scene_id, im_id)
-        if obj_id not in models:
-            raise ValueError(f"no model for obj_id {obj_id}")
-        model = models[obj_id]
-        diameter = float(model["diameter"])
-        pts = model.get("pts")
-        syms = model.get("syms")
-        if error_type in ("mssd", "mspd") and not syms:
-            syms = [{"R": np.eye(3), "t": np.zeros((3, 1))}]
-        K = depth_test = None
-        if error_type in ("mspd", "vsd"):
-            K, depth_src = _camera(cameras, scene_id, im_id)
-            if error_type == "vsd":
-                if depth_src is None:
-                    raise ValueError(f"VSD: no depth image for (scene {scene_id}, im {im_id})")
-                if depth_test_im is None:
-                    depth_test_im = _load_depth(depth_src)
-                depth_test = depth_test_im
-
+        if image is None or image.key != key[:2]:
+            image = _Image(key[:2])
+        im_gts = _image_gts(gts, *key[:2])
+        target = _target_inputs(error_type, key, models, cameras, image, **vsd)
         for est_id, est in ests:
-            R_e = misc.as_rotation(est["R"])
-            t_e = misc.as_translation(est["t"])
-            errs: dict[int, list[float]] = {}
-            visibs: dict[int, float] = {}
-            for gt_id, gt in enumerate(im_gts):
-                if int(gt["obj_id"]) != obj_id:
-                    continue
-                R_g = misc.as_rotation(gt["R"])
-                t_g = misc.as_translation(gt["t"])
-                spheres_overlap = float(np.linalg.norm(t_e - t_g)) < diameter
-                if error_type == "vsd":
-                    if not misc.overlapping_sphere_projections(
-                        0.5 * diameter, t_e.squeeze(), t_g.squeeze()
-                    ):
-                        e = [1.0] * len(vsd_taus)
-                    else:
-                        H, W = depth_test.shape
-                        ck = (scene_id, im_id, gt_id)
-                        if ck not in gt_render_cache:
-                            gt_render_cache[ck] = np.asarray(
-                                render_depth(obj_id, R_g, t_g, K, H, W), dtype=np.float64
-                            )
-                        e = pose_error.vsd(
-                            R_e, t_e, R_g, t_g, depth_test, K, vsd_delta, vsd_taus,
-                            vsd_normalized_by_diameter, diameter,
-                            lambda R, t, K_: render_depth(obj_id, R, t, K_, H, W),
-                            cost_type="step", depth_gt=gt_render_cache[ck],
-                        )  # fmt: skip
-                elif error_type == "mssd":
-                    e = [pose_error.mssd(R_e, t_e, R_g, t_g, pts, syms)] if spheres_overlap else [np.inf]
-                elif error_type == "mspd":
-                    e = [pose_error.mspd(R_e, t_e, R_g, t_g, K, pts, syms)]
-                elif error_type in ("ad", "add", "adi"):
-                    if not spheres_overlap:
-                        e = [np.inf]
-                    else:
-                        use_adi = error_type == "adi" or (
-                            error_type == "ad" and bool(model.get("symmetric", False))
-                        )
-                        fn = pose_error.adi if use_adi else pose_error.add
-                        e = [fn(R_e, t_e, R_g, t_g, pts)]
-                elif error_type == "re":
-                    e = [pose_error.re(R_e, R_g)]
-                else:  # 'te'
-                    e = [pose_error.te(t_e, t_g)]
-                errs[gt_id] = [float(x) for x in e]
-                visibs[gt_id] = _visib_fract(gt)
+            errs, visibs = _estimate_errors(fn, est, im_gts, target)
             out[key].append(
                 {"est_id": est_id, "score": float(est["score"]), "errors": errs,
                  "gt_visib_fracts": visibs}
@@ -518,6 +605,68 @@ def _vsd_unavailable_reason(targets, preselected, cameras, render_depth) -> str 
     return None
 
 
+def _recalls_at(errs_norm: Mapping, ths: Sequence[float], valid, gts, n_top: int) -> list[dict]:
+    """:func:`_recall_from_matches` of normalized errors at each threshold of ``ths`` (one
+    matching per threshold)."""
+    return [
+        _recall_from_matches(_match_all(errs_norm, valid, [th], n_top), valid, gts, n_top)
+        for th in ths
+    ]
+
+
+def _mean_recalls(rs: Sequence[dict], obj_ids: Sequence[int]) -> tuple[float, dict[int, float]]:
+    """Mean recall over thresholds: overall (0 without thresholds) and ``{obj_id: mean}``."""
+    overall = float(np.mean([r["recall"] for r in rs])) if rs else 0.0
+    per_obj = {o: float(np.mean([r["obj_recalls"].get(o, 0.0) for r in rs])) for o in obj_ids}
+    return overall, per_obj
+
+
+def _ar_of(v: float | None, s: float, p: float) -> float:
+    """AR = mean of AR_VSD, AR_MSSD, AR_MSPD; of the last two when ``v`` (VSD) is None."""
+    return float(np.mean([s, p])) if v is None else float(np.mean([v, s, p]))
+
+
+def _split_summary(add_s: dict, add_s_ths, rs_mssd, rs_mspd, rs_vsd, obj_ids, notes, n_input):
+    """The :func:`evaluate_split` dict from the :func:`add_s_recall` result and the BOP19 recall
+    dicts: ``rs_mssd`` / ``rs_mspd`` one per threshold, ``rs_vsd`` (n_tau, n_th) or None."""
+    ar_mssd, ar_mssd_obj = _mean_recalls(rs_mssd, obj_ids)
+    ar_mspd, ar_mspd_obj = _mean_recalls(rs_mspd, obj_ids)
+    if rs_vsd is None:
+        ar_vsd, ar_vsd_obj, vsd_table = None, {o: None for o in obj_ids}, None
+    else:
+        ar_vsd, ar_vsd_obj = _mean_recalls([r for row in rs_vsd for r in row], obj_ids)
+        vsd_table = [[r["recall"] for r in row] for row in rs_vsd]
+    out = {k: add_s[k] for k in [_th_key(th) for th in add_s_ths] + ["add_s_auc"]}
+    out.update(
+        ar_vsd=ar_vsd,
+        ar_mssd=ar_mssd,
+        ar_mspd=ar_mspd,
+        ar=_ar_of(ar_vsd, ar_mssd, ar_mspd),
+        num_targets=add_s["num_targets"],
+        num_estimates=add_s["num_estimates"],
+        num_estimates_input=n_input,
+        notes=notes,
+    )
+    per_object = {}
+    for o in obj_ids:
+        po = dict(add_s["per_object"][o])
+        po.update(
+            ar_vsd=ar_vsd_obj[o],
+            ar_mssd=ar_mssd_obj[o],
+            ar_mspd=ar_mspd_obj[o],
+            ar=_ar_of(ar_vsd_obj[o], ar_mssd_obj[o], ar_mspd_obj[o]),
+        )
+        per_object[o] = po
+    out["per_object"] = per_object
+    out["recalls"] = {
+        "vsd": vsd_table,
+        "mssd": [r["recall"] for r in rs_mssd],
+        "mspd": [r["recall"] for r in rs_mspd],
+    }
+    out["per_target"] = add_s["per_target"]
+    return out
+
+
 def evaluate_split(
     targets: Sequence[Mapping],
     gts: Mapping,
@@ -558,81 +707,29 @@ def evaluate_split(
     preselected = preselect_estimates(estimates, targets, n_top)
     valid = _valid_masks(targets, gts, visib_gt_min)
     obj_ids = sorted({_key(t)[2] for t in targets})
-
-    def recalls_for(errs_norm, ths):
-        return [
-            _recall_from_matches(_match_all(errs_norm, valid, [th], n_top), valid, gts, n_top)
-            for th in ths
-        ]
-
-    def mean_recalls(rs):
-        overall = float(np.mean([r["recall"] for r in rs])) if rs else 0.0
-        per_obj = {o: float(np.mean([r["obj_recalls"].get(o, 0.0) for r in rs])) for o in obj_ids}
-        return overall, per_obj
-
     common = dict(n_top=n_top, preselected=preselected)
+    inputs = (targets, gts, estimates, models, cameras)
     # MSSD.
-    e_mssd = normalize_errors(
-        calc_errors("mssd", targets, gts, estimates, models, cameras, **common), "mssd", models
-    )
-    rs_mssd = recalls_for(e_mssd, mssd_ths)
-    ar_mssd, ar_mssd_obj = mean_recalls(rs_mssd)
+    e_mssd = normalize_errors(calc_errors("mssd", *inputs, **common), "mssd", models)
+    rs_mssd = _recalls_at(e_mssd, mssd_ths, valid, gts, n_top)
     # MSPD.
-    e_mspd = normalize_errors(
-        calc_errors("mspd", targets, gts, estimates, models, cameras, **common),
-        "mspd", models, image_width,
-    )  # fmt: skip
-    rs_mspd = recalls_for(e_mspd, mspd_ths)
-    ar_mspd, ar_mspd_obj = mean_recalls(rs_mspd)
+    e_mspd = normalize_errors(calc_errors("mspd", *inputs, **common), "mspd", models, image_width)
+    rs_mspd = _recalls_at(e_mspd, mspd_ths, valid, gts, n_top)
     # VSD.
+    rs_vsd = None
     reason = _vsd_unavailable_reason(targets, preselected, cameras, render_depth)
     if reason is None:
-        e_vsd = calc_errors(
-            "vsd", targets, gts, estimates, models, cameras, render_depth=render_depth,
-            vsd_delta=vsd_delta, vsd_taus=vsd_taus, **common,
-        )  # fmt: skip
-        rs_vsd = [recalls_for(_element(e_vsd, k), vsd_correct_ths) for k in range(len(vsd_taus))]
-        ar_vsd, ar_vsd_obj = mean_recalls([r for row in rs_vsd for r in row])
-        vsd_table = [[r["recall"] for r in row] for row in rs_vsd]
+        e_vsd = calc_errors("vsd", *inputs, render_depth=render_depth, vsd_delta=vsd_delta,
+                            vsd_taus=vsd_taus, **common)  # fmt: skip
+        rs_vsd = [_recalls_at(_element(e_vsd, k), vsd_correct_ths, valid, gts, n_top)
+                  for k in range(len(vsd_taus))]  # fmt: skip
     else:
         notes.append(reason)
-        ar_vsd, ar_vsd_obj, vsd_table = None, {o: None for o in obj_ids}, None
-    # Classic ADD(-S).
+    # Classic ADD(-S) (no camera needed).
     e_ad = calc_errors("ad", targets, gts, estimates, models, **common)
     add_s = add_s_recall(
         targets, gts, estimates, models, thresholds=add_s_ths, auc_max_mm=auc_max_mm,
         n_top=n_top, visib_gt_min=visib_gt_min, errs=e_ad,
     )  # fmt: skip
-
-    def ar_of(v, s, p):
-        return float(np.mean([s, p])) if v is None else float(np.mean([v, s, p]))
-
-    out = {k: add_s[k] for k in [_th_key(th) for th in add_s_ths] + ["add_s_auc"]}
-    out.update(
-        ar_vsd=ar_vsd,
-        ar_mssd=ar_mssd,
-        ar_mspd=ar_mspd,
-        ar=ar_of(ar_vsd, ar_mssd, ar_mspd),
-        num_targets=add_s["num_targets"],
-        num_estimates=add_s["num_estimates"],
-        num_estimates_input=len(estimates),
-        notes=notes,
-    )
-    per_object = {}
-    for o in obj_ids:
-        po = dict(add_s["per_object"][o])
-        po.update(
-            ar_vsd=ar_vsd_obj[o],
-            ar_mssd=ar_mssd_obj[o],
-            ar_mspd=ar_mspd_obj[o],
-            ar=ar_of(ar_vsd_obj[o], ar_mssd_obj[o], ar_mspd_obj[o]),
-        )
-        per_object[o] = po
-    out["per_object"] = per_object
-    out["recalls"] = {
-        "vsd": vsd_table,
-        "mssd": [r["recall"] for r in rs_mssd],
-        "mspd": [r["recall"] for r in rs_mspd],
-    }
-    out["per_target"] = add_s["per_target"]
-    return out
+    return _split_summary(add_s, add_s_ths, rs_mssd, rs_mspd, rs_vsd, obj_ids, notes,
+                          len(estimates))

@@ -284,3 +284,33 @@ def test_targets_without_estimates_fail_and_add_s_recall_alone():
     r = add_s_recall(TARGETS[:2], GTS, ests, MODELS)
     assert r["per_object"][2]["add_s_0.02d"] == pytest.approx(1.0)
     assert r["per_object"][1]["add_s_0.1d"] == 0.0
+
+
+def test_error_functions_alone():
+    from mrpe_dr.metrics.scores import ERROR_TYPES, _ERROR_FNS, _Image, _Pair, _Target
+
+    assert ERROR_TYPES == ("vsd", "mssd", "mspd", "ad", "add", "adi", "re", "te")
+    m = MODELS[2]
+    d = m["diameter"]
+    t_g = GTS[(1, 0)][1]["t"].reshape(3, 1)
+    image = _Image((1, 0), depth=scene_depth((1, 0)))
+    target = _Target(2, d, m["pts"], m["syms"], True, K, image, render_depth, 15.0, BOP19_VSD_TAUS, True)
+    near = _Pair(I3, t_g + np.array([[0.0], [0.0], [3.0]]), I3, t_g, 1)
+    far = _Pair(I3, t_g + np.array([[2.0 * d], [0.0], [0.0]]), I3, t_g, 1)
+    turned = _Pair(rot([0, 0, 1], np.pi / 2), t_g, I3, t_g, 1)
+    # The shortcuts: inf beyond one diameter, VSD 1 without rendering when the projections part.
+    for et in ("mssd", "ad", "add", "adi"):
+        assert _ERROR_FNS[et](far, target) == [np.inf], et
+    assert _ERROR_FNS["vsd"](far, target) == [1.0] * len(BOP19_VSD_TAUS)
+    assert image.gt_depths == {}
+    assert np.isfinite(_ERROR_FNS["mspd"](far, target)[0])
+    # Near: 3 mm along the plate normal.
+    for et in ("mssd", "ad", "add", "adi", "te"):
+        assert _ERROR_FNS[et](near, target) == [pytest.approx(3.0)], et
+    assert _ERROR_FNS["re"](near, target) == [pytest.approx(0.0, abs=1e-6)]
+    e_vsd = _ERROR_FNS["vsd"](near, target)
+    assert len(e_vsd) == len(BOP19_VSD_TAUS) and list(image.gt_depths) == [1]  # GT cached
+    # 'ad' follows `symmetric`: a 90 deg turn is invisible for ADI, not for ADD.
+    assert _ERROR_FNS["ad"](turned, target) == [pytest.approx(0.0, abs=1e-9)]
+    assert _ERROR_FNS["add"](turned, target)[0] > 10.0
+    assert _ERROR_FNS["re"](turned, target) == [pytest.approx(90.0)]
