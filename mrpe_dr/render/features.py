@@ -40,6 +40,7 @@ can be checked against finite differences.
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Mapping, Sequence
 
@@ -54,11 +55,31 @@ __all__ = ["FeatureRenderer", "CHANNELS"]
 CHANNELS = {"coords": (0, 3), "mask": (3, 4), "mask_visib": (4, 5), "depth": (5, 6)}
 _NC = 6
 
-# per-view record (float32): Q = R^T K^-1 (9, row-major) | o = -R^T t (3) | box lo (3) | box hi (3)
-# | offset (3) | c (3) | 1/s (1) | kz = third row of K^-1 (3) | n_occluders (1) | pad (3)
-_VIEW_STRIDE = 32
-# per-occluder record: Q_j = R_j^T K^-1 (9) | o_j = -R_j^T t_j (3) | lo_j (3) | hi_j (3) | offset_j (3)
+#: Layout of the per-view record (float32, ``_VIEW_STRIDE`` floats per view): field -> (start,
+#: stop). ``Q``, ``o`` in the object frame; box and ``c`` of the view's object (its row).
+_VIEW_FIELDS = {
+    "Q": (0, 9),  # R^T K^-1, row-major: ray direction of pixel (x, y) is Q (x, y, 1)
+    "o": (9, 12),  # -R^T t: the camera centre
+    "lo": (12, 15),  # box lo (padded bbox)
+    "hi": (15, 18),  # box hi
+    "offset": (18, 21),  # object frame -> scene
+    "c": (21, 24),  # normalization centre
+    "inv_s": (24, 25),  # 1 / s
+    "kz": (25, 28),  # third row of K^-1: camera z per unit of ray parameter is kz . (x, y, 1)
+    "n_occ": (28, 29),  # number of occluders of the view
+}
+_VIEW_STRIDE = 32  # 29 used, padded
+#: Layout of the per-occluder record (float32, ``_OCC_STRIDE`` floats per slot), as above for
+#: occluder j at (R_j, t_j): Q_j = R_j^T K^-1, o_j = -R_j^T t_j, its object's box and offset.
+_OCC_FIELDS = {"Q": (0, 9), "o": (9, 12), "lo": (12, 15), "hi": (15, 18), "offset": (18, 21)}
 _OCC_STRIDE = 21
+
+
+def _put(record: np.ndarray, fields: Mapping, name: str, value) -> None:
+    """Write ``value`` into field ``name`` of ``record`` (..., stride): the last axis is the
+    record; ``value`` is reshaped to (..., stop - start)."""
+    a, b = fields[name]
+    record[..., a:b] = np.reshape(value, (*record.shape[:-1], b - a))
 
 
 def _as_array(x, tail: tuple[int, ...], name: str) -> np.ndarray:
@@ -176,15 +197,15 @@ class FeatureRenderer:
         B = len(rows)
         Rt = np.swapaxes(R, -1, -2)
         buf = np.zeros((B, _VIEW_STRIDE), dtype=np.float64)
-        buf[:, 0:9] = (Rt @ Kinv).reshape(B, 9)
-        buf[:, 9:12] = -np.einsum("bij,bj->bi", Rt, t)
-        buf[:, 12:15] = self._box_lo[rows]
-        buf[:, 15:18] = self._box_hi[rows]
-        buf[:, 18:21] = self._offsets[rows]
-        buf[:, 21:24] = self._centers[rows]
-        buf[:, 24] = self._inv_s[rows]
-        buf[:, 25:28] = Kinv[:, 2, :]
-        buf[:, 28] = n_occ
+        _put(buf, _VIEW_FIELDS, "Q", Rt @ Kinv)
+        _put(buf, _VIEW_FIELDS, "o", -np.einsum("bij,bj->bi", Rt, t))
+        _put(buf, _VIEW_FIELDS, "lo", self._box_lo[rows])
+        _put(buf, _VIEW_FIELDS, "hi", self._box_hi[rows])
+        _put(buf, _VIEW_FIELDS, "offset", self._offsets[rows])
+        _put(buf, _VIEW_FIELDS, "c", self._centers[rows])
+        _put(buf, _VIEW_FIELDS, "inv_s", self._inv_s[rows])
+        _put(buf, _VIEW_FIELDS, "kz", Kinv[:, 2, :])
+        _put(buf, _VIEW_FIELDS, "n_occ", n_occ)
         return buf.astype(np.float32).ravel()
 
     def _occluder_buffer(self, occluders, B: int, Kinv: np.ndarray):
@@ -203,11 +224,12 @@ class FeatureRenderer:
                 Rj = _as_array(Rj, (3, 3), "occluder R").reshape(3, 3)
                 tj = _as_array(tj, (3,), "occluder t").reshape(3)
                 _rotation_check(Rj, "occluder R")
-                buf[b, j, 0:9] = (Rj.T @ Kinv[b]).ravel()
-                buf[b, j, 9:12] = -(Rj.T @ tj)
-                buf[b, j, 12:15] = self._box_lo[row]
-                buf[b, j, 15:18] = self._box_hi[row]
-                buf[b, j, 18:21] = self._offsets[row]
+                rec = buf[b, j]
+                _put(rec, _OCC_FIELDS, "Q", Rj.T @ Kinv[b])
+                _put(rec, _OCC_FIELDS, "o", -(Rj.T @ tj))
+                _put(rec, _OCC_FIELDS, "lo", self._box_lo[row])
+                _put(rec, _OCC_FIELDS, "hi", self._box_hi[row])
+                _put(rec, _OCC_FIELDS, "offset", self._offsets[row])
         return n_occ, J, buf.astype(np.float32).ravel()
 
     # -- the kernel ------------------------------------------------------------------------------
@@ -245,85 +267,122 @@ class FeatureRenderer:
             col = j - row * width
         return view, row * width + col, row, col
 
-    def _trace(self, view_buf, occ_buf, n_views: int, height: int, width: int, stride_occ):
+    def _gather(self, buf, base, fields: Mapping, name: str) -> list:
+        """Lane-wise floats (``mi.Float`` each) of field ``name`` of the records of ``buf`` that
+        start at ``base`` (``mi.UInt32``, one record per lane; layout ``fields``)."""
         dr, mi = self._dr, self._mi
-        HW = height * width
-        n = n_views * HW
-        view, pix, row, col = self._lane_pixels(n, height, width)
+        a, b = fields[name]
+        return [dr.gather(mi.Float, buf, base + k) for k in range(a, b)]
 
-        def g(k: int):
-            return dr.gather(mi.Float, view_buf, view * _VIEW_STRIDE + k)
+    def _row_dot(self, q, x, y):
+        """``q . (x, y, 1)`` lane-wise (``q``: 3 floats)."""
+        dr = self._dr
+        return dr.fma(q[0], x, dr.fma(q[1], y, q[2]))
 
-        x = mi.Float(col) + 0.5
-        y = mi.Float(row) + 0.5
-        Q = [g(k) for k in range(9)]
-        d = mi.Vector3f(dr.fma(Q[0], x, dr.fma(Q[1], y, Q[2])),
-                        dr.fma(Q[3], x, dr.fma(Q[4], y, Q[5])),
-                        dr.fma(Q[6], x, dr.fma(Q[7], y, Q[8])))
-        o = mi.Point3f(g(9), g(10), g(11))
-        lo = mi.Point3f(g(12), g(13), g(14))
-        hi = mi.Point3f(g(15), g(16), g(17))
-        off = mi.Vector3f(g(18), g(19), g(20))
-        c = mi.Point3f(g(21), g(22), g(23))
-        inv_s = g(24)
-        kz = dr.fma(g(25), x, dr.fma(g(26), y, g(27)))  # camera z per unit of ray parameter
-        n_occ = mi.UInt32(g(28))
+    def _ray_dir(self, Q, x, y):
+        """``Q (x, y, 1)`` with ``Q`` the 9 floats of a row-major 3x3 matrix: ``mi.Vector3f``."""
+        return self._mi.Vector3f(*(self._row_dot(Q[3 * i:3 * i + 3], x, y) for i in range(3)))
+
+    def _clipped_ray(self, o, d, off, ok, l_near, l_far):
+        """The segment ``[l_near, l_far]`` of ``o + l d`` (object frame) shifted by ``off`` into the
+        scene; inactive lanes get maxt = 0: Mitsuba's ray_test reports a negative maxt as a hit
+        even for inactive lanes, so never hand it one."""
+        dr, mi = self._dr, self._mi
+        ray = mi.Ray3f(dr.fma(d, l_near, o + off), d)
+        ray.maxt = dr.select(ok, l_far - l_near, 0.0)
+        return ray
+
+    def _trace_target(self, view_buf, view, x, y):
+        """Each lane's ray against its view's object: ``(hit, lam, coords (mi.Vector3f,
+        normalized), depth, n_occ)``, with ``lam`` the hit's parameter along ``d = Q (x, y, 1)``."""
+        dr, mi = self._dr, self._mi
+        field = functools.partial(self._gather, view_buf, view * _VIEW_STRIDE, _VIEW_FIELDS)
+        d = self._ray_dir(field("Q"), x, y)
+        o = mi.Point3f(*field("o"))
+        lo = mi.Point3f(*field("lo"))
+        hi = mi.Point3f(*field("hi"))
+        off = mi.Vector3f(*field("offset"))
+        c = mi.Point3f(*field("c"))
+        (inv_s,) = field("inv_s")
+        kz = self._row_dot(field("kz"), x, y)  # camera z per unit of ray parameter
+        n_occ = mi.UInt32(*field("n_occ"))
 
         ok, l_near, l_far = self._box_clip(o, d, lo, hi)
-        ray = mi.Ray3f(dr.fma(d, l_near, o + off), d)
-        # inactive lanes get maxt = 0: Mitsuba's ray_test reports a negative maxt as a hit even
-        # for inactive lanes, so never hand it one
-        ray.maxt = dr.select(ok, l_far - l_near, 0.0)
+        ray = self._clipped_ray(o, d, off, ok, l_near, l_far)
         pi = self.scene.ray_intersect_preliminary(ray, self.coherent, ok)
         hit = ok & pi.is_valid()
         lam = l_near + pi.t
         p = dr.fma(d, lam, o)
         coords = (p - c) * inv_s
-        depth = lam * kz
+        return hit, lam, coords, lam * kz, n_occ
 
-        # occluders: a symbolic loop over this view's slots, all inside this kernel
+    def _occluder_hit(self, occ_buf, base, x, y, lam_max):
+        """Lane-wise ``mi.Bool``: the pixel's ray meets the occluder of the record at ``base``
+        (in that occluder's frame, clipped to its box) before ``lam_max``."""
+        dr, mi = self._dr, self._mi
+        field = functools.partial(self._gather, occ_buf, base, _OCC_FIELDS)
+        d = self._ray_dir(field("Q"), x, y)
+        o = mi.Point3f(*field("o"))
+        ok, l_near, l_far = self._box_clip(o, d, mi.Point3f(*field("lo")),
+                                           mi.Point3f(*field("hi")))
+        l_far = dr.minimum(l_far, lam_max)
+        ok &= l_far > l_near
+        ray = self._clipped_ray(o, d, mi.Vector3f(*field("offset")), ok, l_near, l_far)
+        return ok & self.scene.ray_test(ray, ok)
+
+    def _occlusion(self, occ_buf, stride_occ, view, x, y, hit, lam, n_occ):
+        """Lane-wise ``mi.Bool``: the target's hit is hidden by one of its view's ``n_occ``
+        occluders (a symbolic loop over the view's slots, all inside this kernel)."""
+        dr, mi = self._dr, self._mi
         occluded = mi.Bool(False)
-        if occ_buf is not None:
-            lam_max = lam * (1.0 - 1e-5)
+        if occ_buf is None:
+            return occluded
+        lam_max = lam * (1.0 - 1e-5)
 
-            def cond(j, occluded):
-                return hit & (j < n_occ) & ~occluded
+        def cond(j, occluded):
+            return hit & (j < n_occ) & ~occluded
 
-            def body(j, occluded):
-                base = (view * stride_occ + j) * _OCC_STRIDE
+        def body(j, occluded):
+            base = (view * stride_occ + j) * _OCC_STRIDE
+            return j + 1, occluded | self._occluder_hit(occ_buf, base, x, y, lam_max)
 
-                def h(k: int):
-                    return dr.gather(mi.Float, occ_buf, base + k)
+        _, occluded = dr.while_loop((mi.UInt32(0), occluded), cond, body,
+                                    labels=("j", "occluded"), label="mrpe_occluders")
+        return occluded
 
-                Qj = [h(k) for k in range(9)]
-                dj = mi.Vector3f(dr.fma(Qj[0], x, dr.fma(Qj[1], y, Qj[2])),
-                                 dr.fma(Qj[3], x, dr.fma(Qj[4], y, Qj[5])),
-                                 dr.fma(Qj[6], x, dr.fma(Qj[7], y, Qj[8])))
-                oj = mi.Point3f(h(9), h(10), h(11))
-                okj, ln, lf = self._box_clip(oj, dj, mi.Point3f(h(12), h(13), h(14)),
-                                             mi.Point3f(h(15), h(16), h(17)))
-                lf = dr.minimum(lf, lam_max)
-                okj &= lf > ln
-                rj = mi.Ray3f(dr.fma(dj, ln, oj + mi.Vector3f(h(18), h(19), h(20))), dj)
-                rj.maxt = dr.select(okj, lf - ln, 0.0)
-                occluded = occluded | (okj & self.scene.ray_test(rj, okj))
-                return j + 1, occluded
-
-            _, occluded = dr.while_loop((mi.UInt32(0), occluded), cond, body,
-                                        labels=("j", "occluded"), label="mrpe_occluders")
-        visib = hit & ~occluded
-
-        # one buffer (B, 6, H, W) in which every element is written exactly once: plain scatters
-        # declared as a permutation are fused into this kernel (without ReduceMode.Permute each
-        # dr.scatter to the same target would launch a kernel of its own) and need no memset
+    def _pack(self, view, pix, hit, values: Mapping, n: int, HW: int):
+        """One evaluated buffer (B, 6, H, W) (flat ``mi.Float`` of ``n * 6`` floats) laid out as
+        :data:`CHANNELS`, ``values[name]`` the lane-wise floats of channel ``name``, 0 off the
+        object. Every element is written exactly once: plain scatters declared as a permutation
+        are fused into this kernel (without ReduceMode.Permute each dr.scatter to the same target
+        would launch a kernel of its own) and need no memset."""
+        dr, mi = self._dr, self._mi
         out = dr.empty(mi.Float, n * _NC)
         base = view * (_NC * HW) + pix
         zero = mi.Float(0.0)
-        values = (coords.x, coords.y, coords.z, mi.Float(1.0), dr.select(visib, 1.0, zero), depth)
-        for ch, val in enumerate(values):
-            dr.scatter(out, dr.select(hit, val, zero), base + ch * HW, mode=dr.ReduceMode.Permute)
+        for name, (a, _) in CHANNELS.items():
+            for k, val in enumerate(values[name]):
+                dr.scatter(out, dr.select(hit, val, zero), base + (a + k) * HW,
+                           mode=dr.ReduceMode.Permute)
         dr.eval(out)
         return out
+
+    def _trace(self, view_buf, occ_buf, n_views: int, height: int, width: int, stride_occ):
+        """All ``n_views * H * W`` lanes in one kernel: the (B, 6, H, W) output of :meth:`_pack`.
+        ``view_buf``: the per-view records (:data:`_VIEW_FIELDS`); ``occ_buf``: (B, J) occluder
+        records (:data:`_OCC_FIELDS`) or None; ``stride_occ``: J (opaque ``mi.UInt32``)."""
+        dr, mi = self._dr, self._mi
+        HW = height * width
+        n = n_views * HW
+        view, pix, row, col = self._lane_pixels(n, height, width)
+        x = mi.Float(col) + 0.5
+        y = mi.Float(row) + 0.5
+        hit, lam, coords, depth, n_occ = self._trace_target(view_buf, view, x, y)
+        occluded = self._occlusion(occ_buf, stride_occ, view, x, y, hit, lam, n_occ)
+        visib = hit & ~occluded
+        values = {"coords": (coords.x, coords.y, coords.z), "mask": (mi.Float(1.0),),
+                  "mask_visib": (dr.select(visib, 1.0, mi.Float(0.0)),), "depth": (depth,)}
+        return self._pack(view, pix, hit, values, n, HW)
 
     # -- public API ------------------------------------------------------------------------------
     def render(self, obj_ids, R, t, K, height: int, width: int,
