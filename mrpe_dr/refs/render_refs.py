@@ -464,17 +464,36 @@ def build_references(cfg: RefsConfig) -> dict:
         return _build_references(cfg, stack)
 
 
-def _build_references(cfg: RefsConfig, stack) -> dict:
-    from tqdm import tqdm
+@dataclass
+class _Run:
+    """What the objects of one :func:`build_references` run share."""
 
-    from ..runs import RunLock, check_writable_dir
+    cfg: RefsConfig
+    root: str  # absolute dataset root
+    out: Path
+    info_path: str  # models_info.json of the dataset
+    infos: dict | None  # its entries {obj_id: ...}: only read for carve_bounds=models_info
+    config_hash: str
+    file_cache: dict = field(default_factory=dict)  # {abs path: _file_record}
 
+    @property
+    def need_info(self) -> bool:
+        return _needs_models_info(self.cfg)
+
+
+def _needs_models_info(cfg: RefsConfig) -> bool:
+    """Mesh-less carving inside the models_info box: the object's entry is an input."""
+    return cfg.mesh_less and cfg.carve_bounds == "models_info"
+
+
+def _split_objects(cfg: RefsConfig) -> tuple[str, dict[int, list[dict]], list[int]]:
+    """``(root, {obj_id: samples of the split}, obj_ids to process)``; ConfigError / RefsError for
+    a missing dataset key or folder, an empty split or an object without samples."""
     if not cfg.dataset:
         raise ConfigError("key 'dataset' is required (the BOP dataset root), e.g. dataset=data/synth")
     root = os.path.abspath(cfg.dataset)
     if not os.path.isdir(root):
         raise RefsError(f"dataset folder {root} does not exist (key 'dataset')")
-    out = default_out_dir(cfg)
     index = bop.load_split_index(root, cfg.split, check_models=not cfg.mesh_less)
     by_obj: dict[int, list[dict]] = {}
     for s in index:
@@ -486,14 +505,13 @@ def _build_references(cfg: RefsConfig, stack) -> dict:
         if o not in by_obj:
             raise RefsError(f"object {o}: no samples in split '{cfg.split}' of {root} (objects there: "
                             f"{sorted(by_obj)})")
+    return root, by_obj, obj_ids
 
-    need_info = cfg.mesh_less and cfg.carve_bounds == "models_info"
-    info_path = bop.models_info_path(root, None if cfg.mesh_less else (cfg.model_type or None))
-    infos = bop.load_models_info(info_path) if need_info else None
 
-    # select first, so that an object with too few samples fails before anything is written
-    size_cache: dict = {}
-    chosen_of = {o: _choose(by_obj[o], o, cfg, size_cache) for o in obj_ids}
+def _open_out(out: Path, stack) -> None:
+    """Make ``out`` and ``out/refs``, take the lock (held by ``stack``) and remove stale
+    temporary files."""
+    from ..runs import RunLock, check_writable_dir
 
     check_writable_dir(out, "out", error=RefsError)
     stack.enter_context(RunLock(out, ".refs.lock", "render-refs", error=RefsError))
@@ -501,115 +519,181 @@ def _build_references(cfg: RefsConfig, stack) -> dict:
     refs_dir.mkdir(parents=True, exist_ok=True)
     _remove_stale_tmp(refs_dir)
     _remove_stale_tmp(out)
-    rcfg = _result_config(cfg)
-    config_hash = hashlib.sha256(json.dumps({"format": FORMAT_VERSION, **rcfg},
-                                            sort_keys=True).encode()).hexdigest()
-    meta_path = out / "refs.json"
+
+
+def _start_meta(run: _Run, meta_path: Path) -> tuple[dict, dict]:
+    """``(meta, objects)``: the refs.json content of this run, with ``objects`` the entries of the
+    existing refs.json that have this run's config hash (``meta['objects']`` at first)."""
+    cfg = run.cfg
     old = _load_json_or_empty(meta_path)
     objects = {k: v for k, v in old.get("objects", {}).items()
-               if isinstance(v, dict) and v.get("config_hash") == config_hash}
+               if isinstance(v, dict) and v.get("config_hash") == run.config_hash}
     meta = {
         "format_version": FORMAT_VERSION,
         "N": cfg.n_freqs, "M": cfg.num_refs, "feat_size": cfg.feat_size,
-        "dataset": root, "split": cfg.split, "mesh_less": cfg.mesh_less,
-        "config": to_dict(cfg), "config_hash": config_hash, "objects": objects,
+        "dataset": run.root, "split": cfg.split, "mesh_less": cfg.mesh_less,
+        "config": to_dict(cfg), "config_hash": run.config_hash, "objects": objects,
     }
+    return meta, objects
+
+
+def _object_inputs(run: _Run, obj_id: int, chosen: list[dict]) -> list[dict]:
+    """The input files of one object, ``[{'role', **_file_record}]``: model (mesh mode) or
+    models_info (carve_bounds=models_info), then per reference rgb, mask_visib (and mask)."""
+    cfg = run.cfg
+    inputs = []
+    if cfg.mesh_less:
+        if run.need_info:
+            if obj_id not in run.infos:
+                raise RefsError(f"object {obj_id}: no entry in {run.info_path} (needed by "
+                                f"carve_bounds=models_info)")
+            inputs.append({"role": "models_info", **_file_record(run.info_path, run.file_cache)})
+    else:
+        inputs.append({"role": "model", **_file_record(
+            bop.model_path(run.root, obj_id, cfg.model_type or None), run.file_cache)})
+    for s in chosen:
+        inputs.append({"role": "rgb", **_file_record(s["rgb_path"], run.file_cache)})
+        inputs.append({"role": "mask_visib", **_file_record(s["mask_visib_path"], run.file_cache)})
+        if cfg.mesh_less:
+            inputs.append({"role": "mask", **_file_record(s["mask_path"], run.file_cache)})
+    return inputs
+
+
+def _fingerprint(run: _Run, obj_id: int, samples: list[dict], inputs: list[dict]) -> str:
+    """sha256 of the config hash, the object's annotations in the split and its input files."""
+    return hashlib.sha256(json.dumps({
+        "config_hash": run.config_hash, "obj_id": obj_id,
+        "annotations": _annotations_hash(samples),
+        "inputs": [(r["role"], r["sha256"]) for r in inputs],
+        "info": (run.infos[obj_id] if run.need_info else None),
+    }, sort_keys=True, default=str).encode()).hexdigest()
+
+
+def _up_to_date(run: _Run, obj_id: int, entry: dict | None, fp: str) -> bool:
+    """The object's refs.json ``entry`` has fingerprint ``fp`` and its files exist and agree."""
+    cfg, out = run.cfg, run.out
+    npz_path = refs_npz_path(out, obj_id)
+    ply_path = carved_mesh_path(out, obj_id)
+    return (not cfg.force and entry is not None and entry.get("fingerprint") == fp
+            and npz_path.is_file() and _npz_fingerprint(npz_path) == fp
+            and (not cfg.contact_sheet or contact_sheet_path(out, obj_id).is_file())
+            and (not cfg.mesh_less or (ply_path.is_file() and _file_record(
+                ply_path, {})["sha256"] == entry.get("mesh_sha256"))))
+
+
+def _object_mesh(run: _Run, obj_id: int, chosen: list[dict]):
+    """``(mesh (trimesh, metres), carve bounds (2, 3) or None)``: the carved surface (mesh-less)
+    or the dataset's model."""
+    cfg = run.cfg
+    if cfg.mesh_less:
+        carved, bounds = carve_object(chosen, cfg, run.infos[obj_id] if run.need_info else None)
+        # render exactly the surface that the ply will hold (float32 millimetres)
+        v = (np.asarray(carved.vertices) * 1000.0).astype(np.float32).astype(np.float64) / 1000.0
+        return trimesh.Trimesh(v, np.asarray(carved.faces), process=False), bounds
+    mpath = bop.model_path(run.root, obj_id, cfg.model_type or None)
+    d = bop.load_model(run.root, obj_id) if not cfg.model_type else bop.read_ply(mpath)
+    if len(d["faces"]) == 0:
+        raise RefsError(f"object {obj_id}: model {mpath} has no faces (a mesh is needed "
+                        f"to render coordinates; or use mesh_less=true)")
+    return trimesh.Trimesh(d["pts"], d["faces"], process=False), None
+
+
+def _reference_arrays(renderer, obj_id: int, chosen: list[dict], crops: dict, S: int,
+                      fp: str) -> dict:
+    """The npz arrays of one object (module docstring): its M crops ``crops``
+    (:func:`reference_inputs`) and their renders at S x S."""
+    r = _render(renderer, obj_id, chosen, crops["K"], S)
+    amodal = np.asarray(r["mask"]) > 0.5
+    modal = crops["mask_visib"][:, None] & amodal
+    center, scale = renderer.norm_params[obj_id]
+    return {
+        "R": np.stack([_rotation(s) for s in chosen]).astype(np.float32),
+        "t": np.stack([np.asarray(s["t"], np.float64) for s in chosen]).astype(np.float32),
+        "K": crops["K"].astype(np.float32),
+        "image": crops["image"],
+        "coords": np.asarray(r["coords"], np.float32),
+        "mask_modal": modal,
+        "mask_amodal": amodal,
+        "source": np.array([[s["scene_id"], s["im_id"], s["gt_idx"]] for s in chosen], np.int64),
+        "crop_box": crops["crop_box"].astype(np.float32),
+        "norm_center": np.asarray(center, np.float64).reshape(3),
+        "norm_scale": np.asarray(float(scale), np.float64),
+        "fingerprint": np.array(fp),
+    }
+
+
+def _write_object(run: _Run, obj_id: int, arrays: dict, mesh) -> str | None:
+    """Write the npz, then (mesh-less) the ply, then the contact sheet; returns the ply's sha256
+    (None in mesh mode). In this order, and refs.json after: a run killed in between leaves an
+    npz / ply whose fingerprint / hash disagrees with refs.json, which load_refs /
+    load_carved_meshes reject."""
+    cfg, out = run.cfg, run.out
+    _atomic_npz(refs_npz_path(out, obj_id), arrays)
+    mesh_sha = None
+    if cfg.mesh_less:
+        ply_path = carved_mesh_path(out, obj_id)
+        bop.write_ply(ply_path, mesh.vertices, mesh.faces)
+        mesh_sha = _file_record(ply_path, {})["sha256"]
+    if cfg.contact_sheet:
+        _atomic_png(contact_sheet_path(out, obj_id), contact_sheet(
+            arrays["image"], arrays["coords"], arrays["mask_modal"], arrays["mask_amodal"],
+            cfg.n_freqs, arrays["source"]))
+    return mesh_sha
+
+
+def _make_object(run: _Run, obj_id: int, samples, chosen, inputs, fp: str) -> dict:
+    """Crop, (carve,) render and write the references of one object; returns its refs.json
+    entry."""
+    cfg, out = run.cfg, run.out
+    sheet = contact_sheet_path(out, obj_id)
+    crops = reference_inputs(chosen, cfg)
+    mesh, bounds = _object_mesh(run, obj_id, chosen)
+    renderer = _make_renderer({obj_id: mesh}, cfg)
+    arrays = _reference_arrays(renderer, obj_id, chosen, crops, cfg.feat_size, fp)
+    mesh_sha = _write_object(run, obj_id, arrays, mesh)
+    return {
+        "file": str(refs_npz_path(out, obj_id).relative_to(out)),
+        "sheet": str(sheet.relative_to(out)) if cfg.contact_sheet else None,
+        "mesh": str(carved_mesh_path(out, obj_id).relative_to(out)) if cfg.mesh_less else None,
+        "mesh_sha256": mesh_sha,
+        "carve_bounds_m": bounds.tolist() if bounds is not None else None,
+        "fingerprint": fp, "config_hash": run.config_hash,
+        "num_samples": len(samples),
+        "source": arrays["source"].tolist(),
+        "visib_fract": [float(s["visib_fract"]) for s in chosen],
+        "inputs": inputs,
+    }
+
+
+def _build_references(cfg: RefsConfig, stack) -> dict:
+    from tqdm import tqdm
+
+    root, by_obj, obj_ids = _split_objects(cfg)
+    out = default_out_dir(cfg)
+    info_path = bop.models_info_path(root, None if cfg.mesh_less else (cfg.model_type or None))
+    infos = bop.load_models_info(info_path) if _needs_models_info(cfg) else None
+
+    # select first, so that an object with too few samples fails before anything is written
+    size_cache: dict = {}
+    chosen_of = {o: _choose(by_obj[o], o, cfg, size_cache) for o in obj_ids}
+
+    _open_out(out, stack)
+    config_hash = hashlib.sha256(json.dumps({"format": FORMAT_VERSION, **_result_config(cfg)},
+                                            sort_keys=True).encode()).hexdigest()
+    run = _Run(cfg, root, out, info_path, infos, config_hash)
+    meta_path = out / "refs.json"
+    meta, objects = _start_meta(run, meta_path)
     summary = {"out": out, "rendered": [], "skipped": []}
-    file_cache: dict = {}
     bar = tqdm(obj_ids, desc="references", unit="obj", disable=not cfg.progress)
     for obj_id in bar:
         bar.set_postfix_str(f"obj {obj_id}")
-        samples = by_obj[obj_id]
-        chosen = chosen_of[obj_id]
-        inputs = []
-        if cfg.mesh_less:
-            if need_info:
-                if obj_id not in infos:
-                    raise RefsError(f"object {obj_id}: no entry in {info_path} (needed by "
-                                    f"carve_bounds=models_info)")
-                inputs.append({"role": "models_info", **_file_record(info_path, file_cache)})
-        else:
-            inputs.append({"role": "model", **_file_record(
-                bop.model_path(root, obj_id, cfg.model_type or None), file_cache)})
-        for s in chosen:
-            inputs.append({"role": "rgb", **_file_record(s["rgb_path"], file_cache)})
-            inputs.append({"role": "mask_visib", **_file_record(s["mask_visib_path"], file_cache)})
-            if cfg.mesh_less:
-                inputs.append({"role": "mask", **_file_record(s["mask_path"], file_cache)})
-        fp = hashlib.sha256(json.dumps({
-            "config_hash": config_hash, "obj_id": obj_id,
-            "annotations": _annotations_hash(samples),
-            "inputs": [(r["role"], r["sha256"]) for r in inputs],
-            "info": (infos[obj_id] if need_info else None),
-        }, sort_keys=True, default=str).encode()).hexdigest()
-
-        npz_path = refs_npz_path(out, obj_id)
-        png_path = contact_sheet_path(out, obj_id)
-        ply_path = carved_mesh_path(out, obj_id)
-        entry = objects.get(str(obj_id))
-        if (not cfg.force and entry is not None and entry.get("fingerprint") == fp
-                and npz_path.is_file() and _npz_fingerprint(npz_path) == fp
-                and (not cfg.contact_sheet or png_path.is_file())
-                and (not cfg.mesh_less or (ply_path.is_file() and _file_record(
-                    ply_path, {})["sha256"] == entry.get("mesh_sha256")))):
+        samples, chosen = by_obj[obj_id], chosen_of[obj_id]
+        inputs = _object_inputs(run, obj_id, chosen)
+        fp = _fingerprint(run, obj_id, samples, inputs)
+        if _up_to_date(run, obj_id, objects.get(str(obj_id)), fp):
             summary["skipped"].append(obj_id)
             continue
-
-        crops = reference_inputs(chosen, cfg)
-        if cfg.mesh_less:
-            carved, bounds = carve_object(chosen, cfg, infos[obj_id] if need_info else None)
-            # render exactly the surface that the ply will hold (float32 millimetres)
-            v = (np.asarray(carved.vertices) * 1000.0).astype(np.float32).astype(np.float64) / 1000.0
-            mesh = trimesh.Trimesh(v, np.asarray(carved.faces), process=False)
-        else:
-            mpath = bop.model_path(root, obj_id, cfg.model_type or None)
-            d = bop.load_model(root, obj_id) if not cfg.model_type else bop.read_ply(mpath)
-            if len(d["faces"]) == 0:
-                raise RefsError(f"object {obj_id}: model {mpath} has no faces (a mesh is needed "
-                                f"to render coordinates; or use mesh_less=true)")
-            mesh = trimesh.Trimesh(d["pts"], d["faces"], process=False)
-            bounds = None
-        renderer = _make_renderer({obj_id: mesh}, cfg)
-        r = _render(renderer, obj_id, chosen, crops["K"], cfg.feat_size)
-        amodal = np.asarray(r["mask"]) > 0.5
-        modal = crops["mask_visib"][:, None] & amodal
-        center, scale = renderer.norm_params[obj_id]
-        arrays = {
-            "R": np.stack([_rotation(s) for s in chosen]).astype(np.float32),
-            "t": np.stack([np.asarray(s["t"], np.float64) for s in chosen]).astype(np.float32),
-            "K": crops["K"].astype(np.float32),
-            "image": crops["image"],
-            "coords": np.asarray(r["coords"], np.float32),
-            "mask_modal": modal,
-            "mask_amodal": amodal,
-            "source": np.array([[s["scene_id"], s["im_id"], s["gt_idx"]] for s in chosen], np.int64),
-            "crop_box": crops["crop_box"].astype(np.float32),
-            "norm_center": np.asarray(center, np.float64).reshape(3),
-            "norm_scale": np.asarray(float(scale), np.float64),
-            "fingerprint": np.array(fp),
-        }
-        # order: npz, ply, png, then refs.json; a run killed in between leaves an npz / ply whose
-        # fingerprint / hash disagrees with refs.json, which load_refs / load_carved_meshes reject
-        _atomic_npz(npz_path, arrays)
-        mesh_sha = None
-        if cfg.mesh_less:
-            bop.write_ply(ply_path, mesh.vertices, mesh.faces)
-            mesh_sha = _file_record(ply_path, {})["sha256"]
-        if cfg.contact_sheet:
-            _atomic_png(png_path, contact_sheet(arrays["image"], arrays["coords"], modal, amodal,
-                                                cfg.n_freqs, arrays["source"]))
-        objects[str(obj_id)] = {
-            "file": str(npz_path.relative_to(out)),
-            "sheet": str(png_path.relative_to(out)) if cfg.contact_sheet else None,
-            "mesh": str(ply_path.relative_to(out)) if cfg.mesh_less else None,
-            "mesh_sha256": mesh_sha,
-            "carve_bounds_m": bounds.tolist() if bounds is not None else None,
-            "fingerprint": fp, "config_hash": config_hash,
-            "num_samples": len(samples),
-            "source": arrays["source"].tolist(),
-            "visib_fract": [float(s["visib_fract"]) for s in chosen],
-            "inputs": inputs,
-        }
+        objects[str(obj_id)] = _make_object(run, obj_id, samples, chosen, inputs, fp)
         meta["objects"] = dict(sorted(objects.items(), key=lambda kv: int(kv[0])))
         _atomic_json(meta_path, meta)
         summary["rendered"].append(obj_id)
