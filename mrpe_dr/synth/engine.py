@@ -412,12 +412,9 @@ def generate(cfg: SynthConfig, progress: bool = True, stop_after: int | None = N
         return _generate(cfg, progress, stop_after, log)
 
 
-def _generate(cfg: SynthConfig, progress: bool, stop_after: int | None,
-              log: Callable[[str], None]) -> dict:
-    from tqdm import tqdm
-
-    root = Path(cfg.out_dir)
-    root.mkdir(parents=True, exist_ok=True)
+def _start_dataset(root: Path, cfg: SynthConfig) -> dict[int, SynthObject]:
+    """Check an existing dataset's config, load the objects (writing the models folder unless it
+    is there), write dataset_info.json (with the previous stats), the config and camera.json."""
     prev = _check_existing(root, cfg)
     models = Path(bop.models_dir(root))
     need_models = not (models / "models_info.json").is_file()
@@ -427,8 +424,12 @@ def _generate(cfg: SynthConfig, progress: bool, stop_after: int | None,
     save_resolved(cfg, root, "synth_config.yaml")
     bop.save_camera_json(bop.camera_path(root), cfg.camera.K(), cfg.camera.width,
                          cfg.camera.height, cfg.depth_scale)
+    return objects
 
-    plan = _plan(cfg)
+
+def _done_images(root: Path, plan: list) -> tuple[dict[tuple[str, int], dict[int, dict]], int]:
+    """``({(split, scene_id): {im_id: record}}, images still to render)`` of ``plan``: records
+    from each scene's progress log, else its JSONs; stale temporary files are removed first."""
     done: dict[tuple[str, int], dict[int, dict]] = {}
     todo_total = 0
     for split, sid, mode, n in plan:
@@ -439,62 +440,73 @@ def _generate(cfg: SynthConfig, progress: bool, stop_after: int | None,
             recs = _records_from_jsons(root, split, sid)
         done[(split, sid)] = recs
         todo_total += sum(1 for im in range(n) if im not in recs)
-    if stop_after is not None:
-        todo_total = min(todo_total, stop_after)
-    engine = _Engine(cfg, objects) if todo_total else None
-    rendered = skipped = 0
-    image_seconds: list[float] = []
-    t0 = time.time()
-    bar = tqdm(total=todo_total, disable=not progress, unit="img", dynamic_ncols=True)
-    try:
-        for split, sid, mode, n in plan:
-            recs = done[(split, sid)]
-            sdir = Path(bop.scene_dir(root, split, sid))
-            log_path = sdir / _PROGRESS
+    return done, todo_total
+
+
+@dataclasses.dataclass
+class _Tally:
+    """The counts of one :func:`generate` call."""
+
+    stop_after: int | None  # render at most this many new images
+    rendered: int = 0
+    skipped: int = 0
+    image_seconds: list[float] = dataclasses.field(default_factory=list)
+
+    def full(self) -> bool:
+        """``stop_after`` new images are rendered."""
+        return self.stop_after is not None and self.rendered >= self.stop_after
+
+
+def _render_image(engine: _Engine, cfg: SynthConfig, root: Path, split: str, sid: int, mode: str,
+                  im: int) -> dict:
+    """Render image ``im`` of a scene and write its files; returns its progress record (as it
+    reads back from the JSON log)."""
+    seed = image_seed(cfg.seed, split, sid, im)
+    out = engine.image(seed, mode, im)
+    _save_image_files(root, split, sid, im, out, cfg.depth_scale)
+    L = out["layout"]
+    rec = {"im_id": im,
+           "camera": {"cam_K": engine.K.reshape(-1).tolist(),
+                      "depth_scale": cfg.depth_scale,
+                      "cam_R_w2c": L.R_cw.reshape(-1).tolist(),
+                      "cam_t_w2c": L.t_cw.tolist()},
+           "gt": out["gt"], "gt_info": out["gt_info"], "synth": out["synth"]}
+    return json.loads(json.dumps(rec, sort_keys=True))  # the same as read back
+
+
+def _render_scene(engine: _Engine | None, cfg: SynthConfig, root: Path, scene: tuple,
+                  recs: dict[int, dict], tally: _Tally, bar) -> None:
+    """Render the missing images of ``scene`` = (split, scene_id, mode, n_images) until
+    ``tally`` is full, appending each record to the progress log and ``recs``; the scene JSONs
+    are rewritten every ``flush_every`` images and at the end."""
+    split, sid, mode, n = scene
+    sdir = Path(bop.scene_dir(root, split, sid))
+    log_path = sdir / _PROGRESS
+    since_flush = 0
+    todo = [im for im in range(n) if im not in recs]
+    tally.skipped += n - len(todo)
+    for im in todo:
+        if tally.full():
+            break
+        bar.set_description(f"{split} {sid:06d} ({mode})")
+        t_im = time.time()
+        rec = _render_image(engine, cfg, root, split, sid, mode, im)
+        sdir.mkdir(parents=True, exist_ok=True)
+        _append_progress(log_path, rec)
+        recs[im] = rec
+        tally.image_seconds.append(time.time() - t_im)
+        tally.rendered += 1
+        since_flush += 1
+        bar.update(1)
+        if since_flush >= cfg.flush_every:
+            _write_scene_jsons(root, split, sid, recs)
             since_flush = 0
-            todo = [im for im in range(n) if im not in recs]
-            skipped += n - len(todo)
-            for im in todo:
-                if stop_after is not None and rendered >= stop_after:
-                    break
-                bar.set_description(f"{split} {sid:06d} ({mode})")
-                t_im = time.time()
-                seed = image_seed(cfg.seed, split, sid, im)
-                out = engine.image(seed, mode, im)
-                _save_image_files(root, split, sid, im, out, cfg.depth_scale)
-                L = out["layout"]
-                rec = {"im_id": im,
-                       "camera": {"cam_K": engine.K.reshape(-1).tolist(),
-                                  "depth_scale": cfg.depth_scale,
-                                  "cam_R_w2c": L.R_cw.reshape(-1).tolist(),
-                                  "cam_t_w2c": L.t_cw.tolist()},
-                       "gt": out["gt"], "gt_info": out["gt_info"], "synth": out["synth"]}
-                rec = json.loads(json.dumps(rec, sort_keys=True))  # the same as read back
-                sdir.mkdir(parents=True, exist_ok=True)
-                _append_progress(log_path, rec)
-                recs[im] = rec
-                image_seconds.append(time.time() - t_im)
-                rendered += 1
-                since_flush += 1
-                bar.update(1)
-                if since_flush >= cfg.flush_every:
-                    _write_scene_jsons(root, split, sid, recs)
-                    since_flush = 0
-            if recs:
-                _write_scene_jsons(root, split, sid, recs)
-            if stop_after is not None and rendered >= stop_after:
-                break
-    finally:
-        bar.close()
-        for (split, sid), recs in done.items():  # keep the JSONs in step with the log
-            if recs:
-                _write_scene_jsons(root, split, sid, recs)
-    secs = time.time() - t0
-    # test targets and stats
-    test_recs = {sid: recs for (split, sid), recs in done.items() if split == "test" and recs}
-    if test_recs:
-        bop.save_test_targets(bop.test_targets_path(root),
-                              _test_targets(root, test_recs, cfg.test.min_target_visib))
+    if recs:
+        _write_scene_jsons(root, split, sid, recs)
+
+
+def _scene_stats(done: dict[tuple[str, int], dict[int, dict]]) -> dict:
+    """Per scene ``'<split>/<scene_id>'``: images, instances, mean and histogram of visib_fract."""
     stats = {}
     for (split, sid), recs in sorted(done.items()):
         vf = [inf["visib_fract"] for r in recs.values() for inf in r["gt_info"]]
@@ -503,16 +515,58 @@ def _generate(cfg: SynthConfig, progress: bool, stop_after: int | None,
             "visib_fract_mean": float(np.mean(vf)) if vf else None,
             "visib_fract_hist_0_1_by_0.1": np.histogram(vf, bins=10, range=(0, 1))[0].tolist()
             if vf else []}
+    return stats
+
+
+def _finish_dataset(root: Path, cfg: SynthConfig, objects, plan, done) -> tuple[dict, dict]:
+    """Write the test targets, dataset_info.json with the stats and the contact sheets; returns
+    ``(stats, {split: sheet path or None})``."""
+    test_recs = {sid: recs for (split, sid), recs in done.items() if split == "test" and recs}
+    if test_recs:
+        bop.save_test_targets(bop.test_targets_path(root),
+                              _test_targets(root, test_recs, cfg.test.min_target_visib))
+    stats = _scene_stats(done)
     _write_dataset_info(root, cfg, objects, stats)
     sheets = {}
     if cfg.contact_sheet_images:
         for split in sorted({p[0] for p in plan}):
             sheets[split] = write_contact_sheet(root, split, cfg.contact_sheet_images)
+    return stats, sheets
+
+
+def _generate(cfg: SynthConfig, progress: bool, stop_after: int | None,
+              log: Callable[[str], None]) -> dict:
+    from tqdm import tqdm
+
+    root = Path(cfg.out_dir)
+    root.mkdir(parents=True, exist_ok=True)
+    objects = _start_dataset(root, cfg)
+    plan = _plan(cfg)
+    done, todo_total = _done_images(root, plan)
+    if stop_after is not None:
+        todo_total = min(todo_total, stop_after)
+    engine = _Engine(cfg, objects) if todo_total else None
+    tally = _Tally(stop_after)
+    t0 = time.time()
+    bar = tqdm(total=todo_total, disable=not progress, unit="img", dynamic_ncols=True)
+    try:
+        for scene in plan:
+            _render_scene(engine, cfg, root, scene, done[scene[:2]], tally, bar)
+            if tally.full():
+                break
+    finally:
+        bar.close()
+        for (split, sid), recs in done.items():  # keep the JSONs in step with the log
+            if recs:
+                _write_scene_jsons(root, split, sid, recs)
+    secs = time.time() - t0
+    stats, sheets = _finish_dataset(root, cfg, objects, plan, done)
+    rendered, skipped = tally.rendered, tally.skipped
     ips = rendered / secs if rendered and secs > 0 else 0.0
     complete = all(len(done[(s, i)]) >= n for s, i, _, n in plan)
     log(f"synth: {rendered} images rendered, {skipped} already done, {secs:.1f} s "
         f"({ips:.2f} images/s) -> {root}" + ("" if complete else " (incomplete: rerun to resume)"))
     return {"root": str(root), "rendered": rendered, "skipped": skipped, "seconds": secs,
-            "images_per_s": ips, "image_seconds": image_seconds, "complete": complete,
+            "images_per_s": ips, "image_seconds": tally.image_seconds, "complete": complete,
             "contact_sheets":
             {k: str(v) if v else None for k, v in sheets.items()}, "stats": stats}
