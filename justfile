@@ -4,7 +4,7 @@ python := if path_exists(".venv/bin/python") == "true" { ".venv/bin/python" } el
 default:
     @just --list
 
-# the whole pipeline on the embedded procedural objects: synth -> refs -> train -> eval (~30 min on 2 cores)
+# the whole pipeline on the embedded procedural objects: synth -> refs -> train (15-min budget) -> eval (~30 min on 2 cores; rerun resumes)
 demo *ARGS:
     {{python}} -m mrpe_dr.demo {{ARGS}}
 
@@ -23,6 +23,10 @@ train *ARGS:
 # evaluate a checkpoint or score a results CSV: just eval --dataset DIR --checkpoint CKPT --out OUT
 eval *ARGS:
     {{python}} -m mrpe_dr.eval --config configs/eval.yaml {{ARGS}}
+
+# poses for one image: just predict --image IMG --K K.json --boxes BOXES.json --checkpoint CKPT --models DIR [--out runs/predict]
+predict *ARGS:
+    {{python}} -m mrpe_dr.predict {{ARGS}}
 
 # run the test suite (fails on no tests collected)
 test *ARGS:

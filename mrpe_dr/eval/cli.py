@@ -17,7 +17,8 @@ from .runner import run
 _FLAGS = ("dataset", "split", "checkpoint", "results", "out", "detections", "method", "refs_dir")
 
 
-def _default_config() -> str | None:
+def default_config() -> str | None:
+    """configs/eval.yaml of the checkout, where there is one (the defaults of eval and predict)."""
     p = Path(__file__).resolve().parents[2] / "configs" / "eval.yaml"
     return str(p) if p.is_file() else None
 
@@ -35,7 +36,7 @@ def main(argv: list[str] | None = None) -> int:
     g.add_argument("--detections", help="detections json (default: ground-truth boxes)")
     g.add_argument("--method", choices=("mrpe", "pnp"), help="mrpe (default) or pnp baseline")
     g.add_argument("--refs-dir", dest="refs_dir", help="references (default: the checkpoint's)")
-    add_config_args(parser, EvalConfig, default_config=_default_config())
+    add_config_args(parser, EvalConfig, default_config=default_config())
     args = parser.parse_args(argv)
     try:
         from ..refs.render_refs import RefsError
