@@ -71,6 +71,10 @@ bench-one *ARGS:
 learning-speed *ARGS:
     {{python}} bench/learning_speed.py {{ARGS}}
 
+# can the extractor fit a fixed set? nine objects against one, per set size / width / per-object mode: just fit-test --name X [--per-object 256] [--objs 2] [--mode tail]; --table lists the runs
+fit-test *ARGS:
+    {{python}} bench/fit_test.py {{ARGS}}
+
 # where a training step's time goes: torch.profiler, FLOPs per sample, GFLOP/s (needs the demo data)
 profile-step *ARGS:
     {{python}} bench/profile_step.py {{ARGS}}
