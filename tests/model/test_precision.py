@@ -58,11 +58,15 @@ def test_bf16_is_close_to_fp32_and_outputs_float32():
         a, b = _run(ref), _run(bf)
     for k in ("G", "E", "mask", "R_c", "t_c", "R", "t"):
         assert b[k].dtype == torch.float32, k
-    # bf16 has 8 mantissa bits: ~0.4 % relative error per op, a few % after a dozen layers
+    # bf16 has 8 mantissa bits: ~0.4 % relative error per op, a few % after a dozen layers.
+    # The largest of the 500 k errors is one outlier pixel and moves with the init (0.077-0.103
+    # over seeds 0-2, class code relu or linear, mean 0.006 in every case): bound the 99.9 %
+    # quantile (0.043-0.046 there) and the mean, and the maximum only loosely
     for k in ("G", "E", "mask"):
-        err = (a[k] - b[k]).abs().max()
-        assert err < 0.1, (k, float(err))
-        assert (a[k] - b[k]).abs().mean() < 0.02, k
+        err = (a[k] - b[k]).abs().flatten()
+        assert err.quantile(0.999) < 0.06, (k, float(err.quantile(0.999)))
+        assert err.max() < 0.15, (k, float(err.max()))
+        assert err.mean() < 0.02, k
     # the pose maths runs in float32 on float32 head outputs: rotations stay orthonormal
     eye = torch.eye(3).expand_as(b["R_c"])
     assert torch.allclose(b["R_c"] @ b["R_c"].transpose(-1, -2), eye, atol=1e-5)
