@@ -34,7 +34,8 @@ from mrpe_dr.model.extractor import ExtractorConfig, FeatureExtractor  # noqa: E
 from mrpe_dr.model.losses import feature_losses  # noqa: E402
 from mrpe_dr.model.mrpe import decode_geometry, encode_geometry, needs_rays  # noqa: E402
 from mrpe_dr.render import FeatureRenderer  # noqa: E402
-from mrpe_dr.train import StepSampler, load_meshes  # noqa: E402
+from mrpe_dr.data.meshes import load_meshes  # noqa: E402
+from mrpe_dr.train import StepSampler  # noqa: E402
 
 
 def main(argv=None) -> int:

@@ -46,7 +46,8 @@ from mrpe_dr.geometry.encoding import positional_encoding_image  # noqa: E402
 from mrpe_dr.model.extractor import ExtractorConfig, FeatureExtractor  # noqa: E402
 from mrpe_dr.model.losses import feature_losses, per_frequency_l1  # noqa: E402
 from mrpe_dr.render import FeatureRenderer  # noqa: E402
-from mrpe_dr.train import OptimConfig, load_meshes, lr_factor  # noqa: E402
+from mrpe_dr.data.meshes import load_meshes  # noqa: E402
+from mrpe_dr.train import OptimConfig, lr_factor  # noqa: E402
 
 N_FREQS = 5
 EVAL_PER_OBJECT = 64
@@ -72,9 +73,9 @@ def choose_items(ds: QueryCropDataset, obj_ids: list[int], per_object: int) -> l
 
 def scale_widths(w: float) -> dict:
     """Encoder and decoder widths of the CPU default network times ``w``."""
-    from mrpe_dr.model.extractor import _PRESETS
+    from mrpe_dr.model.extractor import BACKBONE_PRESETS
 
-    _, widths, dec = _PRESETS["resnet"]
+    _, widths, dec = BACKBONE_PRESETS["resnet"]
     return dict(widths=tuple(max(1, round(w * x)) for x in widths),
                 decoder_widths=tuple(max(1, round(w * x)) for x in dec))
 
@@ -127,6 +128,8 @@ def evaluate(net, data: dict, obj_ids: list[int]) -> dict:
 
 
 def run(a) -> int:
+    if a.threads:
+        torch.set_num_threads(a.threads)
     torch.manual_seed(a.seed)
     root = a.dataset
     obj_ids = ([int(x) for x in a.objs.split(",")] if a.objs
@@ -229,6 +232,9 @@ def main(argv=None) -> int:
     p.add_argument("--lr", type=float, default=1e-3)
     p.add_argument("--eval-every", type=int, default=250)
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--threads", type=int, default=0,
+                   help="torch threads (0: torch's default); 1 lets two runs share 2 cores "
+                        "without waiting on each other's OpenMP barriers")
     p.add_argument("--out", default="runs/fit")
     p.add_argument("--table", action="store_true", help="print the table of the runs in --out")
     a = p.parse_args(argv)

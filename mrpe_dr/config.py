@@ -67,14 +67,13 @@ def _coerce(value: Any, tp: Any, key: str, src: str) -> Any:
     if origin in (typing.Union, types.UnionType):
         if value is None and type(None) in args:
             return None
-        errs = []
         for a in args:
             if a is type(None):
                 continue
             try:
                 return _coerce(value, a, key, src)
-            except ConfigError as e:
-                errs.append(str(e))
+            except ConfigError:
+                pass
         raise ConfigError(f"{src}: key '{key}': expected {_type_name(tp)}, got {value!r}")
     if origin is typing.Literal:
         if value not in args:
@@ -101,6 +100,18 @@ def _coerce(value: Any, tp: Any, key: str, src: str) -> Any:
         return tuple(out) if origin is tuple else out
     if tp is Any:
         return value
+    if tp in (bool, int, float, str):
+        return _coerce_scalar(value, tp, key, src)
+    if tp is dict or typing.get_origin(tp) is dict:
+        if not isinstance(value, dict):
+            raise ConfigError(f"{src}: key '{key}': expected a mapping, got {value!r}")
+        return dict(value)
+    return value
+
+
+def _coerce_scalar(value: Any, tp: type, key: str, src: str) -> Any:
+    """:func:`_coerce` for ``tp`` bool, int, float or str (strings of numbers and bools are
+    parsed; a bool is never a number)."""
     if tp is bool:
         if isinstance(value, bool):
             return value
@@ -135,11 +146,7 @@ def _coerce(value: Any, tp: Any, key: str, src: str) -> Any:
         if isinstance(value, (str, int, float)) and not isinstance(value, bool):
             return str(value)
         raise ConfigError(f"{src}: key '{key}': expected str, got {value!r}")
-    if tp is dict or typing.get_origin(tp) is dict:
-        if not isinstance(value, dict):
-            raise ConfigError(f"{src}: key '{key}': expected a mapping, got {value!r}")
-        return dict(value)
-    return value
+    raise AssertionError(tp)  # pragma: no cover  (tp is one of the four)
 
 
 def _non_finite(value: Any) -> Any:

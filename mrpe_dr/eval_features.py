@@ -48,12 +48,14 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import torch
 
 from .geometry.encoding import GATE_AMPLITUDE
+from .model.extractor import FEATURE_SIZE
 
 __all__ = ["coord_errors", "mask_iou", "evaluate_features", "main"]
 
@@ -110,25 +112,43 @@ def _coords_rgb(c: np.ndarray, mask: np.ndarray) -> np.ndarray:
     return img
 
 
-def evaluate_features(checkpoint, dataset, split: str = "test", scene_ids=None,
-                      min_visib: float = 0.1, batch: int = 16, max_items: int = 0,
-                      n_pictures: int = 2, progress: bool = True,
-                      min_amplitude: float = GATE_AMPLITUDE) -> tuple[dict, np.ndarray | None]:
-    """The feature report of ``checkpoint`` on ``dataset/split`` (see the module docstring).
+@dataclass
+class _Setup:
+    """What :func:`evaluate_features` reads per batch: the model, the crops, the renderer of the
+    ground truth and the per-object constants."""
 
-    Returns ``(report dict, picture (H, W, 3) uint8 or None)``.
-    """
-    import cv2
+    ck: dict
+    obj_ids: list
+    infos: dict
+    model: torch.nn.Module
+    ecfg: object
+    ds: object
+    idx: list
+    renderer: object
+    norm: dict
+    sym_R: torch.Tensor
+    sym_t: torch.Tensor
+    colors: object
 
+    @property
+    def is_rgb(self) -> bool:
+        return self.ecfg.feature == "rgb"
+
+    @property
+    def is_pe(self) -> bool:
+        return self.ecfg.feature.startswith("pe")
+
+
+def _setup(checkpoint, dataset, split, scene_ids, min_visib, max_items) -> _Setup:
+    """Data set-up: the checkpoint's model (eval mode), the split's crops (``scene_ids`` only, at
+    most ``max_items`` drawn with seed 0), the renderer, normalisation and symmetries."""
     from .checkpoint import build_model, check_objects, load_checkpoint
     from .data import bop
-    from .data.dataset import QueryCropDataset, collate
-    from .geometry.camera import object_ray_directions
+    from .data.dataset import QueryCropDataset
+    from .data.meshes import load_meshes
+    from .data.symmetries import symmetry_tensors
     from .geometry.encoding import normalization_params
-    from .model.mrpe import decode_geometry, encode_geometry, needs_rays
     from .render import FeatureRenderer
-    from .train import load_meshes, symmetry_tensors
-    from .viz import contact_sheet, put_label
 
     ck = load_checkpoint(checkpoint)
     obj_ids = [int(o) for o in ck["obj_ids"]]
@@ -151,122 +171,169 @@ def evaluate_features(checkpoint, dataset, split: str = "test", scene_ids=None,
     renderer = FeatureRenderer(meshes)
     norm = {o: normalization_params(np.asarray(meshes[o].vertices)) for o in obj_ids}
     sym_R, sym_t = symmetry_tensors(infos, obj_ids)
-    is_rgb = ecfg.feature == "rgb"
     colors = None
-    if is_rgb:
+    if ecfg.feature == "rgb":
         from .render.colors import SurfaceColors
 
         colors = SurfaceColors.from_dataset(dataset, obj_ids)
-    per: dict[int, dict[str, list]] = {o: {} for o in obj_ids}
-    pics: dict[int, list] = {o: [] for o in obj_ids}
-    N = ecfg.n_freqs
-    is_pe = ecfg.feature.startswith("pe")
-    from .model.diagnostics import DecoderActivity, class_code_stats
+    return _Setup(ck, obj_ids, infos, model, ecfg, ds, idx, renderer, norm, sym_R, sym_t, colors)
 
-    activity = DecoderActivity(model.extractor)
-    it = range(0, len(idx), batch)
-    if progress:
-        from tqdm import tqdm
-        it = tqdm(it, desc=f"features {split}", unit="batch", file=sys.stderr)
-    for start in it:
-        b = collate([ds[i] for i in idx[start:start + batch]])
-        gt = renderer.render(b["obj_id"], b["R"], b["t"], b["K"], 64, 64)
-        activity.set_batch(b["obj_index"])
-        with torch.no_grad():
-            ext = model.extractor(b["image"], b["obj_index"])
-        modal = b["mask_visib"] * gt["mask"]
-        G = ext["G"]
-        pred_n = torch.full_like(gt["coords"], float("nan")) if is_rgb else decode_geometry(G, ecfg.feature, N)
-        oi = b["obj_index"]
-        c = torch.stack([torch.as_tensor(norm[int(o)][0]) for o in b["obj_id"]]).float()
-        s = torch.tensor([float(norm[int(o)][1]) for o in b["obj_id"]])
-        to_m = lambda x: x * s[:, None, None, None] + c[:, :, None, None]  # noqa: E731
-        gt_m = to_m(gt["coords"])
-        errors = lambda p: coord_errors(to_m(p), gt_m, modal, sym_R[oi], sym_t[oi])[0]  # noqa: E731
-        err = errors(pred_n)
-        extra = {}  # 'pe' only: errors with the first k frequencies, and with the amplitude gate
-        if ecfg.feature == "pe":
-            for k in range(1, N):
-                extra[k] = errors(decode_geometry(G[:, :6 * k], "pe", k))
-            extra[N] = err
-            extra["gated"] = errors(decode_geometry(G, "pe", N, min_amplitude))
-        diam = torch.tensor([infos[int(o)]["diameter"] / 1000.0 for o in b["obj_id"]])
-        iou_v = mask_iou(ext["mask_visib"], modal)
-        iou_a = mask_iou(ext["mask"], gt["mask"])
-        if is_rgb:
-            G_gt = encode_geometry(gt["coords"], gt["mask"], "rgb", N,
-                                   color=colors.add_to(gt, b["obj_id"])["color"])
-        if is_pe:
-            rays = object_ray_directions(b["R"], b["K"], 64, 64) if needs_rays(ecfg.feature) else None
-            G_gt = encode_geometry(gt["coords"], gt["mask"], ecfg.feature, N, rays)
-        for k in range(len(b["obj_id"])):
-            o = int(b["obj_id"][k])
-            mk = modal[k, 0] > 0.5
-            if not bool(mk.any()):
-                continue
-            e = err[k][mk]
-            r = per[o]
-            r.setdefault("coord_err_mm", []).append(float(e.median()) * 1000.0)
-            r.setdefault("coord_err_rel", []).append(100.0 * float(e.median() / diam[k]))
-            if extra:
-                r.setdefault("coord_err_rel_by_k", []).append(
-                    [100.0 * float(extra[j][k][mk].median() / diam[k]) for j in range(1, N + 1)])
-                r.setdefault("coord_err_rel_gated", []).append(
-                    100.0 * float(extra["gated"][k][mk].median() / diam[k]))
-            within = float("nan") if is_rgb else 100.0 * float((e < 0.1 * diam[k]).double().mean())
-            r.setdefault("pix_within_10pct", []).append(within)
-            r.setdefault("iou_visib", []).append(100.0 * float(iou_v[k]))
-            r.setdefault("iou_amodal", []).append(100.0 * float(iou_a[k]))
-            if is_rgb:
-                r.setdefault("rgb_l1", []).append(float((G[k] - G_gt[k]).abs()[:, mk].mean()))
-            if is_pe:
-                l1 = (G[k] - G_gt[k]).abs()[:, mk].mean(1).view(N, -1).mean(1)
-                l0 = G_gt[k].abs()[:, mk].mean(1).view(N, -1).mean(1)
-                r.setdefault("pe_l1", []).append(l1.tolist())
-                r.setdefault("pe_l1_zero", []).append(l0.tolist())
-            if len(pics[o]) < n_pictures:
-                img = (b["image"][k].permute(1, 2, 0).numpy() * 255).astype(np.uint8)
-                img = cv2.resize(img, (64, 64), interpolation=cv2.INTER_AREA)
-                mnp = mk.numpy()
-                em = np.nan_to_num(np.clip(err[k].numpy() / (0.1 * float(diam[k])), 0, 1))
-                heat = cv2.applyColorMap((em * 255).astype(np.uint8), cv2.COLORMAP_INFERNO)[..., ::-1].copy()
-                heat[em >= 1] = 255
-                heat[~mnp] = 0
-                shown_gt, shown = (G_gt[k], G[k]) if is_rgb else (gt["coords"][k], pred_n[k])
-                tiles = [img, _coords_rgb(shown_gt.numpy(), mnp), _coords_rgb(shown.numpy(), mnp), heat]
-                up = [cv2.resize(t, (128, 128), interpolation=cv2.INTER_NEAREST) for t in tiles]
-                put_label(up[0], f"obj {o}")
-                if not is_rgb:
-                    put_label(up[3], f"{r['coord_err_mm'][-1]:.1f} mm")
-                pics[o].append(np.concatenate(up, axis=1))
 
-    def agg(rows: dict) -> dict:
-        out = {"n": len(rows.get("coord_err_mm", []))}
-        for key, v in rows.items():
-            a = np.asarray(v, dtype=np.float64)
-            out[key] = np.round(a.mean(axis=0), 4).tolist() if a.ndim > 1 else round(float(a.mean()), 3)
-        return out
+def _batch_features(su: _Setup, b: dict, activity, min_amplitude: float) -> dict:
+    """One batch: the ground truth rendered at the crop intrinsics, the extractor's output, the
+    decoded coordinates and their per-pixel errors (metres), mask IoUs and the true feature."""
+    from .geometry.camera import object_ray_directions
+    from .model.mrpe import decode_geometry, encode_geometry, needs_rays
 
-    per_obj = {str(o): agg(per[o]) for o in obj_ids if per[o]}
-    keys = ["coord_err_mm", "coord_err_rel", "pix_within_10pct", "iou_visib", "iou_amodal"]
-    if is_pe:
-        keys += ["pe_l1", "pe_l1_zero"]
+    ecfg, N = su.ecfg, su.ecfg.n_freqs
+    gt = su.renderer.render(b["obj_id"], b["R"], b["t"], b["K"], FEATURE_SIZE, FEATURE_SIZE)
+    activity.set_batch(b["obj_index"])
+    with torch.no_grad():
+        ext = su.model.extractor(b["image"], b["obj_index"])
+    modal = b["mask_visib"] * gt["mask"]
+    G = ext["G"]
+    pred_n = torch.full_like(gt["coords"], float("nan")) if su.is_rgb else decode_geometry(G, ecfg.feature, N)
+    oi = b["obj_index"]
+    c = torch.stack([torch.as_tensor(su.norm[int(o)][0]) for o in b["obj_id"]]).float()
+    s = torch.tensor([float(su.norm[int(o)][1]) for o in b["obj_id"]])
+    to_m = lambda x: x * s[:, None, None, None] + c[:, :, None, None]  # noqa: E731
+    gt_m = to_m(gt["coords"])
+    errors = lambda p: coord_errors(to_m(p), gt_m, modal, su.sym_R[oi], su.sym_t[oi])[0]  # noqa: E731
+    err = errors(pred_n)
+    extra = {}  # 'pe' only: errors with the first k frequencies, and with the amplitude gate
     if ecfg.feature == "pe":
+        for k in range(1, N):
+            extra[k] = errors(decode_geometry(G[:, :6 * k], "pe", k))
+        extra[N] = err
+        extra["gated"] = errors(decode_geometry(G, "pe", N, min_amplitude))
+    G_gt = None
+    if su.is_rgb:
+        G_gt = encode_geometry(gt["coords"], gt["mask"], "rgb", N,
+                               color=su.colors.add_to(gt, b["obj_id"])["color"])
+    if su.is_pe:
+        rays = object_ray_directions(b["R"], b["K"], FEATURE_SIZE, FEATURE_SIZE) if needs_rays(ecfg.feature) else None
+        G_gt = encode_geometry(gt["coords"], gt["mask"], ecfg.feature, N, rays)
+    return {"gt": gt, "modal": modal, "G": G, "G_gt": G_gt, "pred_n": pred_n, "err": err,
+            "extra": extra, "diam": torch.tensor([su.infos[int(o)]["diameter"] / 1000.0 for o in b["obj_id"]]),
+            "iou_v": mask_iou(ext["mask_visib"], modal), "iou_a": mask_iou(ext["mask"], gt["mask"])}
+
+
+def _record_instance(r: dict, f: dict, k: int, mk: torch.Tensor, su: _Setup) -> None:
+    """Append instance ``k``'s values (visible pixels ``mk``) to its object's rows ``r``."""
+    N, err, extra, diam, G, G_gt = su.ecfg.n_freqs, f["err"], f["extra"], f["diam"], f["G"], f["G_gt"]
+    e = err[k][mk]
+    r.setdefault("coord_err_mm", []).append(float(e.median()) * 1000.0)
+    r.setdefault("coord_err_rel", []).append(100.0 * float(e.median() / diam[k]))
+    if extra:
+        r.setdefault("coord_err_rel_by_k", []).append(
+            [100.0 * float(extra[j][k][mk].median() / diam[k]) for j in range(1, N + 1)])
+        r.setdefault("coord_err_rel_gated", []).append(
+            100.0 * float(extra["gated"][k][mk].median() / diam[k]))
+    within = float("nan") if su.is_rgb else 100.0 * float((e < 0.1 * diam[k]).double().mean())
+    r.setdefault("pix_within_10pct", []).append(within)
+    r.setdefault("iou_visib", []).append(100.0 * float(f["iou_v"][k]))
+    r.setdefault("iou_amodal", []).append(100.0 * float(f["iou_a"][k]))
+    if su.is_rgb:
+        r.setdefault("rgb_l1", []).append(float((G[k] - G_gt[k]).abs()[:, mk].mean()))
+    if su.is_pe:
+        l1 = (G[k] - G_gt[k]).abs()[:, mk].mean(1).view(N, -1).mean(1)
+        l0 = G_gt[k].abs()[:, mk].mean(1).view(N, -1).mean(1)
+        r.setdefault("pe_l1", []).append(l1.tolist())
+        r.setdefault("pe_l1_zero", []).append(l0.tolist())
+
+
+def _picture_row(image: torch.Tensor, f: dict, k: int, mk: torch.Tensor, o: int, err_mm: float,
+                 is_rgb: bool) -> np.ndarray:
+    """One row of features.png: crop, true coordinates, predicted coordinates, error map."""
+    import cv2
+
+    from .viz import put_label
+
+    err, diam = f["err"], f["diam"]
+    img = (image.permute(1, 2, 0).numpy() * 255).astype(np.uint8)
+    img = cv2.resize(img, (FEATURE_SIZE, FEATURE_SIZE), interpolation=cv2.INTER_AREA)
+    mnp = mk.numpy()
+    em = np.nan_to_num(np.clip(err[k].numpy() / (0.1 * float(diam[k])), 0, 1))
+    heat = cv2.applyColorMap((em * 255).astype(np.uint8), cv2.COLORMAP_INFERNO)[..., ::-1].copy()
+    heat[em >= 1] = 255
+    heat[~mnp] = 0
+    shown_gt, shown = (f["G_gt"][k], f["G"][k]) if is_rgb else (f["gt"]["coords"][k], f["pred_n"][k])
+    tiles = [img, _coords_rgb(shown_gt.numpy(), mnp), _coords_rgb(shown.numpy(), mnp), heat]
+    up = [cv2.resize(t, (128, 128), interpolation=cv2.INTER_NEAREST) for t in tiles]
+    put_label(up[0], f"obj {o}")
+    if not is_rgb:
+        put_label(up[3], f"{err_mm:.1f} mm")
+    return np.concatenate(up, axis=1)
+
+
+def _agg(rows: dict) -> dict:
+    """Means over an object's instances (element-wise for the per-frequency lists)."""
+    out = {"n": len(rows.get("coord_err_mm", []))}
+    for key, v in rows.items():
+        a = np.asarray(v, dtype=np.float64)
+        out[key] = np.round(a.mean(axis=0), 4).tolist() if a.ndim > 1 else round(float(a.mean()), 3)
+    return out
+
+
+def _aggregate(per: dict, obj_ids: list, feature: str) -> tuple[dict, dict]:
+    """Aggregation: ``(per_object, all)``, ``all`` the mean over the objects."""
+    per_obj = {str(o): _agg(per[o]) for o in obj_ids if per[o]}
+    keys = ["coord_err_mm", "coord_err_rel", "pix_within_10pct", "iou_visib", "iou_amodal"]
+    if feature.startswith("pe"):
+        keys += ["pe_l1", "pe_l1_zero"]
+    if feature == "pe":
         keys += ["coord_err_rel_by_k", "coord_err_rel_gated"]
-    if is_rgb:
+    if feature == "rgb":
         keys += ["rgb_l1"]
     allv = {}
     for key in keys:
         vals = [np.asarray(per_obj[o][key]) for o in per_obj]
         allv[key] = np.round(np.mean(vals, axis=0), 4).tolist() if vals[0].ndim else round(float(np.mean(vals)), 3)
     allv["n"] = sum(per_obj[o]["n"] for o in per_obj)
+    return per_obj, allv
+
+
+def evaluate_features(checkpoint, dataset, split: str = "test", scene_ids=None,
+                      min_visib: float = 0.1, batch: int = 16, max_items: int = 0,
+                      n_pictures: int = 2, progress: bool = True,
+                      min_amplitude: float = GATE_AMPLITUDE) -> tuple[dict, np.ndarray | None]:
+    """The feature report of ``checkpoint`` on ``dataset/split`` (see the module docstring).
+
+    Returns ``(report dict, picture (H, W, 3) uint8 or None)``.
+    """
+    from .data.dataset import collate
+    from .model.diagnostics import DecoderActivity, class_code_stats
+    from .viz import contact_sheet
+
+    su = _setup(checkpoint, dataset, split, scene_ids, min_visib, max_items)
+    obj_ids, ecfg = su.obj_ids, su.ecfg
+    per: dict[int, dict[str, list]] = {o: {} for o in obj_ids}
+    pics: dict[int, list] = {o: [] for o in obj_ids}
+    activity = DecoderActivity(su.model.extractor)
+    it = range(0, len(su.idx), batch)
+    if progress:
+        from tqdm import tqdm
+        it = tqdm(it, desc=f"features {split}", unit="batch", file=sys.stderr)
+    for start in it:
+        b = collate([su.ds[i] for i in su.idx[start:start + batch]])
+        f = _batch_features(su, b, activity, min_amplitude)
+        for k in range(len(b["obj_id"])):
+            o = int(b["obj_id"][k])
+            mk = f["modal"][k, 0] > 0.5
+            if not bool(mk.any()):
+                continue
+            _record_instance(per[o], f, k, mk, su)
+            if len(pics[o]) < n_pictures:
+                pics[o].append(_picture_row(b["image"][k], f, k, mk, o, per[o]["coord_err_mm"][-1],
+                                            su.is_rgb))
+    per_obj, allv = _aggregate(per, obj_ids, ecfg.feature)
     dead = activity.dead_channels()
     activity.close()
-    report = {"checkpoint": str(checkpoint), "step": int(ck.get("step", -1)), "dataset": str(dataset),
+    report = {"checkpoint": str(checkpoint), "step": int(su.ck.get("step", -1)), "dataset": str(dataset),
               "split": split, "scene_ids": list(scene_ids) if scene_ids else None,
-              "feature": ecfg.feature, "n_freqs": N, "min_amplitude": min_amplitude, "all": allv,
-              "per_object": per_obj, "per_object_mode": ecfg.per_object,
-              "class_code": class_code_stats(model.extractor),
+              "feature": ecfg.feature, "n_freqs": ecfg.n_freqs, "min_amplitude": min_amplitude,
+              "all": allv, "per_object": per_obj, "per_object_mode": ecfg.per_object,
+              "class_code": class_code_stats(su.model.extractor),
               "dead_decoder_channels": {str(obj_ids[c]): d for c, d in dead.items()}}
     tiles = [t for o in obj_ids for t in pics[o]]
     picture = contact_sheet(tiles, cols=2) if tiles else None

@@ -178,7 +178,8 @@ def run(checkpoint, dataset, split: str = "test", scene_ids=None, refs_dir=None,
     from .data import bop
     from .data.dataset import QueryCropDataset, collate
     from .render import FeatureRenderer
-    from .train import load_meshes, reference_bank
+    from .data.meshes import load_meshes
+    from .refs.bank import reference_bank
 
     ck = load_checkpoint(checkpoint)
     obj_ids = [int(o) for o in ck["obj_ids"]]

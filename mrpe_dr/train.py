@@ -41,7 +41,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Optional
 
-import numpy as np
 import torch
 import torch.distributed as dist
 
@@ -52,12 +51,16 @@ from .config import ConfigError, add_config_args, load_config, save_resolved, to
 from .data import bop
 from .data.augment import occlusion_paste
 from .data.dataset import QueryCropDataset, collate
+from .data.meshes import load_meshes
+from .data.symmetries import symmetry_tensors
 from .geometry import canonical_symmetric_pose
 from .model import MRPE, MRPEConfig
+from .model.extractor import FEATURE_SIZE
+from .refs.bank import reference_bank
 from .model.losses import LossConfig, MRPELoss
 
 __all__ = ["DataConfig", "AugConfig", "OptimConfig", "TrainConfig", "Trainer", "main",
-           "load_meshes", "symmetry_tensors", "reference_bank"]
+           "EPOCH_SEED_STRIDE", "OCCLUSION_SEED_STRIDE"]
 
 
 @dataclass
@@ -190,53 +193,11 @@ RESUMABLE_KEYS = ("out", "resume", "progress", "threads", "device", "variant", "
 """Config keys that a resumed run may change (the rest is the run's identity, in run.json)."""
 
 
-# ----------------------------------------------------------------------------------------------
-# data helpers
-
-
-def load_meshes(root, obj_ids) -> dict:
-    """BOP models (metres) as trimesh meshes, for the renderer."""
-    import trimesh
-
-    out = {}
-    for o in obj_ids:
-        m = bop.load_model(root, int(o))
-        out[int(o)] = trimesh.Trimesh(vertices=m["pts"], faces=m["faces"], process=False)
-    return out
-
-
-def symmetry_tensors(infos: dict, obj_ids, step: float = 0.05):
-    """Symmetry transforms per object for the symmetric grid loss.
-
-    Returns ``(R (O,S,3,3), t (O,S,3) metres)``, identity first, shorter sets padded with the
-    identity (a repeated identity does not change a min over the set).
-    """
-    sets = []
-    for o in obj_ids:
-        syms = bop.get_symmetry_transformations(infos[int(o)], max_sym_disc_step=step)
-        sets.append((np.stack([s["R"] for s in syms]), np.stack([s["t"].reshape(3) / 1000.0 for s in syms])))
-    S = max(len(r) for r, _ in sets)
-    Rs = np.tile(np.eye(3), (len(sets), S, 1, 1))
-    ts = np.zeros((len(sets), S, 3))
-    for i, (r, t) in enumerate(sets):
-        Rs[i, :len(r)], ts[i, :len(t)] = r, t
-    return torch.tensor(Rs, dtype=torch.float32), torch.tensor(ts, dtype=torch.float32)
-
-
-def reference_bank(refs_dir, obj_ids, colors=None):
-    """A :class:`~mrpe_dr.model.ReferenceBank` from a `render-refs` folder (with the surface
-    colours of ``colors``, a :class:`~mrpe_dr.render.SurfaceColors`, for feature 'rgb')."""
-    from .model.mrpe import ReferenceBank
-    from .refs import load_refs
-
-    refs = load_refs(refs_dir, [int(o) for o in obj_ids])
-    per = {}
-    for o in obj_ids:
-        r = refs[int(o)]
-        per[int(o)] = {"R": r["R"], "t": r["t"], "K": r["K"], "image": r["image"],
-                       "coords": r["coords"], "mask_visib": r["mask_modal"], "mask": r["mask_amodal"]}
-    bank = ReferenceBank.from_objects(per)
-    return bank.with_colors(colors) if colors is not None else bank
+EPOCH_SEED_STRIDE = 100003
+"""The data order of epoch ``e`` is the permutation seeded by ``seed * EPOCH_SEED_STRIDE + e``."""
+OCCLUSION_SEED_STRIDE = 1000003
+"""The occlusion paste of step ``s`` on rank ``r`` of ``world`` is seeded by
+``seed * OCCLUSION_SEED_STRIDE + s * world + r``."""
 
 
 class StepSampler(torch.utils.data.Sampler):
@@ -257,7 +218,7 @@ class StepSampler(torch.utils.data.Sampler):
         for s in range(self.start, self.steps):
             epoch, b = divmod(s, self.per_epoch)
             if epoch != cur:
-                g = torch.Generator().manual_seed(self.seed * 100003 + epoch)
+                g = torch.Generator().manual_seed(self.seed * EPOCH_SEED_STRIDE + epoch)
                 perm, cur = torch.randperm(self.n, generator=g), epoch
             base = (b * self.world + self.rank) * self.batch
             idx = perm[(base + torch.arange(self.batch)) % self.n]
@@ -317,43 +278,39 @@ class Trainer:
 
     def __init__(self, cfg: TrainConfig):
         self.cfg = cfg
+        self._setup_process()
+        self._build_data()
+        self._build_model()
+        self._build_optim()
+
+    def _setup_process(self) -> None:
+        """Threads, device and variant checks, and the process group under torchrun."""
+        cfg = self.cfg
         self.world = int(os.environ.get("WORLD_SIZE", "1"))
         self.rank = int(os.environ.get("RANK", "0"))
         self.distributed = self.world > 1
         if cfg.threads:
             torch.set_num_threads(cfg.threads)
         runs.check_device(cfg.device, error=ConfigError)
-        runs.check_variant(cfg.variant or ("cuda_ad_rgb" if cfg.device == "cuda"
-                                           else "llvm_ad_rgb"), error=ConfigError)
+        runs.check_variant(self._variant(), error=ConfigError)
         if self.distributed and not dist.is_initialized():
             dist.init_process_group("nccl" if cfg.device == "cuda" else "gloo")
         self.device = torch.device(cfg.device if cfg.device == "cpu"
                                    else f"cuda:{int(os.environ.get('LOCAL_RANK', 0))}")
+
+    def _variant(self) -> str:
+        """The Mitsuba variant: ``variant``, else llvm_ad_rgb on cpu and cuda_ad_rgb on cuda."""
+        return self.cfg.variant or ("cuda_ad_rgb" if self.cfg.device == "cuda" else "llvm_ad_rgb")
+
+    def _build_data(self) -> None:
+        """The objects, the training crops (offline split or online rendering), diameters,
+        symmetries, surface colours ('rgb'), the references and the renderer of the targets."""
+        cfg = self.cfg
         root = Path(cfg.data.dataset)
         infos = bop.load_models_info(bop.models_info_path(root))
         # sorted: the AdaIN rows, obj_index and the ReferenceBank rows all follow this order
         self.obj_ids = sorted(int(o) for o in cfg.data.obj_ids) if cfg.data.obj_ids else sorted(infos)
-        aug = dict(dzi_shift=cfg.aug.dzi_shift if cfg.aug.dzi else 0.0,
-                   dzi_scale=cfg.aug.dzi_scale if cfg.aug.dzi else 0.0,
-                   color_jitter=cfg.aug.color_strength if cfg.aug.color else 0.0, seed=cfg.seed)
-        if cfg.data.online:
-            if cfg.data.bbox_key != "bbox_visib":
-                raise ConfigError("key 'data.bbox_key': online rendering crops around bbox_visib only")
-            if cfg.data.max_samples:
-                raise ConfigError("key 'data.max_samples': online rendering has no fixed training "
-                                  "instances to keep (set data.online=false or max_samples=0)")
-            from .synth.online import OnlineCropDataset
-
-            self.dataset = OnlineCropDataset(
-                root, self.obj_ids, input_size=cfg.model.extractor.input_size,
-                min_visib_fract=cfg.data.min_visib_fract, train=True,
-                length=cfg.optim.batch_size * cfg.optim.steps, spp=cfg.data.online_spp or None,
-                threads=cfg.data.online_threads, **aug)
-        else:
-            self.dataset = QueryCropDataset(
-                root, cfg.data.split, self.obj_ids, input_size=cfg.model.extractor.input_size,
-                min_visib_fract=cfg.data.min_visib_fract, bbox_key=cfg.data.bbox_key, train=True,
-                cache_mb=cfg.data.image_cache_mb, **aug)
+        self.dataset = self._dataset(root)
         if cfg.data.max_samples:
             self.dataset.items = self.dataset.items[:cfg.data.max_samples]
         self.diameters = torch.tensor([infos[o]["diameter"] / 1000.0 for o in self.obj_ids])
@@ -367,8 +324,37 @@ class Trainer:
         self.refs = reference_bank(self.refs_dir, self.obj_ids, self.colors).to(self.device)
         from .render import FeatureRenderer
 
-        variant = cfg.variant or ("cuda_ad_rgb" if cfg.device == "cuda" else "llvm_ad_rgb")
-        self.renderer = FeatureRenderer(load_meshes(root, self.obj_ids), variant=variant)
+        self.renderer = FeatureRenderer(load_meshes(root, self.obj_ids), variant=self._variant())
+
+    def _dataset(self, root: Path):
+        """The training crops: :class:`~mrpe_dr.synth.online.OnlineCropDataset` with
+        ``data.online``, else :class:`~mrpe_dr.data.dataset.QueryCropDataset` of the split."""
+        cfg = self.cfg
+        aug = dict(dzi_shift=cfg.aug.dzi_shift if cfg.aug.dzi else 0.0,
+                   dzi_scale=cfg.aug.dzi_scale if cfg.aug.dzi else 0.0,
+                   color_jitter=cfg.aug.color_strength if cfg.aug.color else 0.0, seed=cfg.seed)
+        if not cfg.data.online:
+            return QueryCropDataset(
+                root, cfg.data.split, self.obj_ids, input_size=cfg.model.extractor.input_size,
+                min_visib_fract=cfg.data.min_visib_fract, bbox_key=cfg.data.bbox_key, train=True,
+                cache_mb=cfg.data.image_cache_mb, **aug)
+        if cfg.data.bbox_key != "bbox_visib":
+            raise ConfigError("key 'data.bbox_key': online rendering crops around bbox_visib only")
+        if cfg.data.max_samples:
+            raise ConfigError("key 'data.max_samples': online rendering has no fixed training "
+                              "instances to keep (set data.online=false or max_samples=0)")
+        from .synth.online import OnlineCropDataset
+
+        return OnlineCropDataset(
+            root, self.obj_ids, input_size=cfg.model.extractor.input_size,
+            min_visib_fract=cfg.data.min_visib_fract, train=True,
+            length=cfg.optim.batch_size * cfg.optim.steps, spp=cfg.data.online_spp or None,
+            threads=cfg.data.online_threads, **aug)
+
+    def _build_model(self) -> None:
+        """The network (seeded by ``seed``; DDP-wrapped under torchrun), the loss and the stage
+        timers."""
+        cfg = self.cfg
         cfg.model.extractor.n_objects = len(self.obj_ids)
         torch.manual_seed(cfg.seed)
         self.model = MRPE(cfg.model).to(self.device)
@@ -377,6 +363,14 @@ class Trainer:
             self.net = torch.nn.parallel.DistributedDataParallel(
                 self.model, device_ids=None if cfg.device == "cpu" else [self.device.index])
         self.criterion = MRPELoss(cfg.loss)
+        self.timer = _Timer()
+        self.timer.hook(self.model.extractor, "extractor")
+        self.timer.hook(self.model.multi_head, "multi_head")
+        self.timer.hook(self.model.single_head, "single_head")
+
+    def _build_optim(self) -> None:
+        """AdamW, the warm-up + cosine schedule, the step counters and the output folder."""
+        cfg = self.cfg
         self.opt = torch.optim.AdamW(self.model.parameters(), lr=cfg.optim.lr,
                                      weight_decay=cfg.optim.weight_decay)
         self.sched = torch.optim.lr_scheduler.LambdaLR(self.opt, lr_lambda(cfg.optim))
@@ -384,10 +378,6 @@ class Trainer:
         self.train_time = 0.0  # summed step wall time (s), kept in the checkpoint
         self.clock = time.perf_counter  # the clock of the step times and the time budget
         self.out = Path(cfg.out)
-        self.timer = _Timer()
-        self.timer.hook(self.model.extractor, "extractor")
-        self.timer.hook(self.model.multi_head, "multi_head")
-        self.timer.hook(self.model.single_head, "single_head")
 
     # -- rendering on the torch side ---------------------------------------------------------
     def render(self, obj_ids, R, t, K, height, width):
@@ -484,11 +474,11 @@ class Trainer:
         R_g, t_g = b["R"], b["t"]
         if cfg.loss.sym_canonical:  # the feature target at the canonical symmetric pose
             R_g, t_g, _ = canonical_symmetric_pose(R_g, t_g, sym_R, sym_t)
-        gt = self.render(b["obj_id"], R_g, t_g, b["K"], 64, 64)
+        gt = self.render(b["obj_id"], R_g, t_g, b["K"], FEATURE_SIZE, FEATURE_SIZE)
         modal = b["mask_visib"] * gt["mask"]
         image = b["image"]
         if cfg.aug.occlusion:
-            g = torch.Generator().manual_seed(cfg.seed * 1000003 + self.step * self.world + self.rank)
+            g = torch.Generator().manual_seed(cfg.seed * OCCLUSION_SEED_STRIDE + self.step * self.world + self.rank)
             image, modal, _ = occlusion_paste(image.cpu(), b["mask_visib_in"].cpu(), modal.cpu(), g,
                                               prob=cfg.aug.occlusion_prob)
             image, modal = image.to(dev), modal.to(dev)
@@ -619,6 +609,34 @@ class Trainer:
         cfg = self.cfg
         main_rank = self.rank == 0
         ck_path = self.out / "last.pt"
+        self._start(ck_path)
+        self.model.train()
+        it = iter(self.loader(self.step))
+        bar = self._progress_bar() if main_rank and cfg.progress else None
+        last = {}
+        try:
+            while not self.finished():
+                last = self._timed_step(it)
+                if main_rank:
+                    self._after_step(last, bar, ck_path)
+        except KeyboardInterrupt:  # Ctrl-C: keep the steps done (cli_call says how to resume)
+            if bar is not None:
+                bar.close()
+            if main_rank:
+                self.save_interrupted(ck_path, last)
+            raise
+        if bar is not None:
+            bar.close()
+        if self.distributed:
+            dist.barrier()
+        return last
+
+    def _start(self, ck_path: Path) -> None:
+        """Before the first step: check (resume) and record the run's identity (rank 0), load the
+        checkpoint or the ``init_from`` weights, write config.yaml and cut the log back to the
+        step resumed from."""
+        cfg = self.cfg
+        main_rank = self.rank == 0
         resuming = cfg.resume and ck_path.exists()
         if main_rank:
             ident = self.identity()
@@ -638,63 +656,54 @@ class Trainer:
         if main_rank:
             save_resolved(cfg, self.out)
             _truncate_log(self.out / "log.jsonl", self.step)
-        self.model.train()
-        it = iter(self.loader(self.step))
-        bar = None
-        if main_rank and cfg.progress:
-            from tqdm import tqdm
 
-            if cfg.optim.time_budget_min > 0:  # a bar over the budget's seconds
-                bar = tqdm(total=round(60 * cfg.optim.time_budget_min), initial=round(self.train_time),
-                           desc="train (s)", dynamic_ncols=True)
-            else:
-                bar = tqdm(total=cfg.optim.steps, initial=self.step, desc="train", dynamic_ncols=True)
-        last = {}
-        try:
-            while not self.finished():
-                t0 = self.clock()
-                with self.timer.scope("data"):
-                    batch = next(it)
-                parts = self.train_step(batch)
-                self.step += 1
-                dt = self.clock() - t0
-                if self.distributed:  # every rank must stop at the same step
-                    t = torch.tensor([dt], dtype=torch.float64)
-                    dist.all_reduce(t, op=dist.ReduceOp.MAX)
-                    dt = float(t)
-                self.train_time += dt
-                self.set_time_lr()
-                times = self.timer.pop()
-                last = {"step": self.step, "lr": self.opt.param_groups[0]["lr"], "s_per_step": dt,
-                        "train_time_s": self.train_time, **parts,
-                        **{f"t_{k}": v for k, v in times.items()}}
-                if main_rank:
-                    if bar is not None:
-                        bar.update(1 if cfg.optim.time_budget_min <= 0
-                                   else round(self.train_time) - bar.n)
-                        bar.set_postfix(loss=f"{parts['total']:.3f}", feat=f"{parts['feat']:.3f}",
-                                        cand=f"{parts['pose_candidates']:.3f}",
-                                        ref=f"{parts['pose_refined']:.3f}", s_step=f"{dt:.2f}")
-                    done = self.finished()
-                    if self.step % cfg.log_every == 0 or done:
-                        _append_jsonl(self.out / "log.jsonl", last)
-                    if self.step % cfg.ckpt_every == 0 or done:
-                        save_checkpoint(ck_path, self.state())
-                        _plot(self.out)
-                    if cfg.snapshot_every and self.step % cfg.snapshot_every == 0:
-                        save_checkpoint(self.out / "snapshots" / f"step_{self.step:06d}.pt",
-                                        self.state(weights_only=True))
-        except KeyboardInterrupt:  # Ctrl-C: keep the steps done (cli_call says how to resume)
-            if bar is not None:
-                bar.close()
-            if main_rank:
-                self.save_interrupted(ck_path, last)
-            raise
+    def _progress_bar(self):
+        """A tqdm bar over the steps, or over the time budget's seconds."""
+        from tqdm import tqdm
+
+        cfg = self.cfg
+        if cfg.optim.time_budget_min > 0:  # a bar over the budget's seconds
+            return tqdm(total=round(60 * cfg.optim.time_budget_min), initial=round(self.train_time),
+                        desc="train (s)", dynamic_ncols=True)
+        return tqdm(total=cfg.optim.steps, initial=self.step, desc="train", dynamic_ncols=True)
+
+    def _timed_step(self, it) -> dict:
+        """One step on the loader's next batch; returns its log line (losses, lr, times)."""
+        t0 = self.clock()
+        with self.timer.scope("data"):
+            batch = next(it)
+        parts = self.train_step(batch)
+        self.step += 1
+        dt = self.clock() - t0
+        if self.distributed:  # every rank must stop at the same step
+            t = torch.tensor([dt], dtype=torch.float64)
+            dist.all_reduce(t, op=dist.ReduceOp.MAX)
+            dt = float(t)
+        self.train_time += dt
+        self.set_time_lr()
+        times = self.timer.pop()
+        return {"step": self.step, "lr": self.opt.param_groups[0]["lr"], "s_per_step": dt,
+                "train_time_s": self.train_time, **parts,
+                **{f"t_{k}": v for k, v in times.items()}}
+
+    def _after_step(self, last: dict, bar, ck_path: Path) -> None:
+        """Rank 0 after a step: the bar, the log line, the checkpoint and the snapshot."""
+        cfg = self.cfg
         if bar is not None:
-            bar.close()
-        if self.distributed:
-            dist.barrier()
-        return last
+            bar.update(1 if cfg.optim.time_budget_min <= 0
+                       else round(self.train_time) - bar.n)
+            bar.set_postfix(loss=f"{last['total']:.3f}", feat=f"{last['feat']:.3f}",
+                            cand=f"{last['pose_candidates']:.3f}",
+                            ref=f"{last['pose_refined']:.3f}", s_step=f"{last['s_per_step']:.2f}")
+        done = self.finished()
+        if self.step % cfg.log_every == 0 or done:
+            _append_jsonl(self.out / "log.jsonl", last)
+        if self.step % cfg.ckpt_every == 0 or done:
+            save_checkpoint(ck_path, self.state())
+            _plot(self.out)
+        if cfg.snapshot_every and self.step % cfg.snapshot_every == 0:
+            save_checkpoint(self.out / "snapshots" / f"step_{self.step:06d}.pt",
+                            self.state(weights_only=True))
 
 
 def _append_jsonl(path: Path, row: dict) -> None:

@@ -161,9 +161,9 @@ def image_size(path) -> tuple[int, int]:
     if size is None:
         import cv2
 
-        from .bop.images import _imread
+        from .bop.images import decode_image_file
 
-        im = _imread(path, cv2.IMREAD_UNCHANGED)
+        im = decode_image_file(path, cv2.IMREAD_UNCHANGED)
         size = (int(im.shape[1]), int(im.shape[0]))
     return size
 

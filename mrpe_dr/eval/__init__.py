@@ -74,11 +74,7 @@ from __future__ import annotations
 import mrpe_dr  # noqa: F401  (selects a usable libLLVM before Dr.Jit is imported)
 
 from .config import DESCRIPTION, METRIC_KEYS, MM, EvalConfig, EvalError
-from .data import (_cameras, _gts_mm, _im_targets, _image_width, _is_rotation, _render_depth_fn,
-                   _rows_mm, _valid_gt_ids, gt_boxes, load_split, metric_models, select_detections)
-from .model_run import _prepare_out, _run_identity, _run_model, _timing_summary, _warmup
-from .overlays import _overlays, _sample_images
-from .report import _json_safe, _write_report
+from .data import gt_boxes, load_split, metric_models, select_detections
 from .runner import run
 from .cli import main
 

@@ -139,27 +139,53 @@ def _warmup(est, cfg: EvalConfig, split: dict, im) -> None:
         est.estimate(rgb, split["cams"][(s, i)]["K"], dets)
 
 
-def _run_model(cfg: EvalConfig, split: dict, out: Path, skipped: Counter, notes: list):
-    """Run the estimator over the images not done yet, writing results, stage CSVs and
-    progress image by image; returns (estimator, boxes, stage names, records, run identity)."""
-    import torch
+def _load_detections(cfg: EvalConfig, split: dict, notes: list):
+    """``(boxes label, detections per (scene, image) or None)``: ``cfg.detections`` read and
+    grouped by image (a note counts the target images without one), None for ground-truth boxes."""
+    if not cfg.detections:
+        return ("gt+jitter" if cfg.bbox_jitter > 0 else "gt"), None
+    dets_all = defaultdict(list)
+    for d in bop.load_detections(cfg.detections):
+        dets_all[(d["scene_id"], d["im_id"])].append(d)
+    n_none = sum(1 for im in split["images"] if not dets_all.get(im))
+    if n_none:
+        notes.append(f"{n_none} of {len(split['images'])} target image(s) have no detection "
+                     f"in {cfg.detections}: their targets count as misses")
+    return f"detections:{cfg.detections}", dets_all
 
+
+def _image_boxes(cfg: EvalConfig, split: dict, dets_all, targets, known, s: int, i: int):
+    """``(detections, skipped Counter)`` of image ``(s, i)``: its ground-truth boxes (jittered
+    with the image's own seed) or its detections selected per target."""
+    im_skip = Counter()
+    if dets_all is None:
+        rng = np.random.default_rng([cfg.seed, s, i]) if cfg.bbox_jitter > 0 else None
+        dets, n_empty = gt_boxes(split["gts"][(s, i)], targets, cfg.bbox_jitter, rng)
+        if n_empty:
+            im_skip["gt_box_empty"] += n_empty
+    else:
+        dets, c = select_detections(dets_all.get((s, i), []), targets, known, cfg.det_per_target)
+        im_skip.update(c)
+    return dets, im_skip
+
+
+def _write_results(writer, stage_w: dict, s: int, i: int, results: list, time_s: float) -> None:
+    """The image's rows: final poses to ``writer``, each stage's poses to its ``stage_w`` CSV."""
+    base = {"scene_id": s, "im_id": i, "time": time_s}
+    writer.write([{**base, "obj_id": r["obj_id"], "score": r["score"], "R": r["R"],
+                   "t": r["t"]} for r in results])
+    for n, w in stage_w.items():
+        k = 0 if n == "medoid" else int(n.split("_")[1])
+        w.write([{**base, "obj_id": r["obj_id"], "score": r["score"],
+                  "R": r["R_m"] if k == 0 else r["stages"][k - 1][0],
+                  "t": r["t_m"] if k == 0 else r["stages"][k - 1][1]} for r in results])
+
+
+def _estimator(cfg: EvalConfig, split: dict):
+    """The :class:`~mrpe_dr.pipeline.PoseEstimator` of the config and the names of its
+    intermediate stages (``medoid``, ``iter_1``.. for MRPE; none for PnP)."""
     from ..pipeline import PoseEstimator, iter_stage
 
-    if cfg.threads:
-        torch.set_num_threads(cfg.threads)
-    if cfg.detections:
-        boxes = f"detections:{cfg.detections}"
-        dets_all = defaultdict(list)
-        for d in bop.load_detections(cfg.detections):
-            dets_all[(d["scene_id"], d["im_id"])].append(d)
-        n_none = sum(1 for im in split["images"] if not dets_all.get(im))
-        if n_none:
-            notes.append(f"{n_none} of {len(split['images'])} target image(s) have no detection "
-                         f"in {cfg.detections}: their targets count as misses")
-    else:
-        boxes = "gt+jitter" if cfg.bbox_jitter > 0 else "gt"
-        dets_all = None
     est = PoseEstimator.from_checkpoint(
         cfg.checkpoint, cfg.dataset, refs_dir=cfg.refs_dir or None, device=cfg.device,
         obj_ids=split["obj_ids"], variant=cfg.variant, n_iters=cfg.n_iters,
@@ -167,6 +193,18 @@ def _run_model(cfg: EvalConfig, split: dict, out: Path, skipped: Counter, notes:
         pnp_iterations=cfg.pnp_iterations, pnp_min_amplitude=cfg.pnp_min_amplitude)
     stage_names = (["medoid"] + [iter_stage(k) for k in range(1, cfg.n_iters + 1)]
                    if cfg.method == "mrpe" else [])
+    return est, stage_names
+
+
+def _run_model(cfg: EvalConfig, split: dict, out: Path, skipped: Counter, notes: list):
+    """Run the estimator over the images not done yet, writing results, stage CSVs and
+    progress image by image; returns (estimator, boxes, stage names, records, run identity)."""
+    import torch
+
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
+    boxes, dets_all = _load_detections(cfg, split, notes)
+    est, stage_names = _estimator(cfg, split)
     ident = _run_identity(cfg, boxes, split, est.refs_dir)
     recs, dropped = _prepare_out(cfg, out, ident, stage_names)
     save_resolved(cfg, out)
@@ -191,27 +229,10 @@ def _run_model(cfg: EvalConfig, split: dict, out: Path, skipped: Counter, notes:
                 skipped["image_unreadable"] += 1
                 notes.append(f"scene {s} im {i}: image not read ({e})")
                 continue
-            im_skip = Counter()
-            if dets_all is None:
-                rng = np.random.default_rng([cfg.seed, s, i]) if cfg.bbox_jitter > 0 else None
-                dets, n_empty = gt_boxes(split["gts"][(s, i)], im_targets[(s, i)],
-                                         cfg.bbox_jitter, rng)
-                if n_empty:
-                    im_skip["gt_box_empty"] += n_empty
-            else:
-                dets, c = select_detections(dets_all.get((s, i), []), im_targets[(s, i)], known,
-                                            cfg.det_per_target)
-                im_skip.update(c)
+            dets, im_skip = _image_boxes(cfg, split, dets_all, im_targets[(s, i)], known, s, i)
             results, info = est.estimate_with_info(rgb, cam["K"], dets)
             im_skip.update(info["skipped"])
-            base = {"scene_id": s, "im_id": i, "time": info["time_s"]}
-            writer.write([{**base, "obj_id": r["obj_id"], "score": r["score"], "R": r["R"],
-                           "t": r["t"]} for r in results])
-            for n, w in stage_w.items():
-                k = 0 if n == "medoid" else int(n.split("_")[1])
-                w.write([{**base, "obj_id": r["obj_id"], "score": r["score"],
-                          "R": r["R_m"] if k == 0 else r["stages"][k - 1][0],
-                          "t": r["t_m"] if k == 0 else r["stages"][k - 1][1]} for r in results])
+            _write_results(writer, stage_w, s, i, results, info["time_s"])
             rec = {"scene_id": s, "im_id": i, "time_s": info["time_s"],
                    "n_objects": info["n_objects"], "n_estimates": info["n_estimates"],
                    "timings": info["timings"], "skipped": dict(im_skip),

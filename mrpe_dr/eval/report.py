@@ -19,6 +19,13 @@ def _fmt(v, pct=True):
 
 
 def _write_report(path: Path, m: dict, cfg: EvalConfig, overlays: list[Path], skipped_detail):
+    L = (_header_lines(m, cfg) + _metric_lines(m) + _timing_lines(m)
+         + _skipped_lines(m, skipped_detail) + _notes_lines(m, overlays))
+    atomic_write_text(path, "\n".join(L) + "\n")
+
+
+def _header_lines(m: dict, cfg: EvalConfig) -> list[str]:
+    """The title and what was evaluated: dataset, method, boxes, counts."""
     L = ["# mrpe_dr evaluation", ""]
     L.append(f"- dataset: `{cfg.dataset}`, split `{cfg.split}`")
     if m["method"] == "results":
@@ -39,7 +46,12 @@ def _write_report(path: Path, m: dict, cfg: EvalConfig, overlays: list[Path], sk
     L.append(f"- boxes: {btxt}")
     L.append(f"- images: {m['num_images']}, targets: {m['num_targets']}, "
              f"estimates (pre-selected): {m['num_estimates']}")
-    L += ["", "## Metrics (%)", "",
+    return L
+
+
+def _metric_lines(m: dict) -> list[str]:
+    """The metrics, per object and per stage."""
+    L = ["", "## Metrics (%)", "",
           "| AR | AR_VSD | AR_MSSD | AR_MSPD | ADD(-S) 0.02d | ADD(-S) 0.05d | ADD(-S) 0.1d | AUC ADD(-S) |",
           "|---|---|---|---|---|---|---|---|",
           "| " + " | ".join(_fmt(m[k]) for k in ("ar", "ar_vsd", "ar_mssd", "ar_mspd", "add_s_0.02d",
@@ -58,7 +70,12 @@ def _write_report(path: Path, m: dict, cfg: EvalConfig, overlays: list[Path], sk
             L.append(f"| {k} | {_fmt(v)} |")
     else:
         L.append("No intermediate poses (results mode scores only the final poses).")
-    L += ["", "## Timings", ""]
+    return L
+
+
+def _timing_lines(m: dict) -> list[str]:
+    """Time per image and object, per stage and per object id."""
+    L = ["", "## Timings", ""]
     if m["timings"]:
         tpo = m["time_per_object_s"]
         L.append(f"Time per image {_fmt(m['time_per_image_s'] * 1e3, False)} ms (mean), per object "
@@ -81,7 +98,12 @@ def _write_report(path: Path, m: dict, cfg: EvalConfig, overlays: list[Path], sk
                  f"estimated, so there are no stage timings.")
     else:
         L.append("No timing information.")
-    L += ["", "## Skipped", ""]
+    return L
+
+
+def _skipped_lines(m: dict, skipped_detail) -> list[str]:
+    """What was skipped, with the first 20 details."""
+    L = ["", "## Skipped", ""]
     if m["skipped"]:
         for k, v in sorted(m["skipped"].items()):
             L.append(f"- {k}: {v}")
@@ -91,7 +113,12 @@ def _write_report(path: Path, m: dict, cfg: EvalConfig, overlays: list[Path], sk
             L.append(f"  - ... {len(skipped_detail) - 20} more")
     else:
         L.append("Nothing was skipped.")
-    L += ["", "## Notes", ""]
+    return L
+
+
+def _notes_lines(m: dict, overlays: list[Path]) -> list[str]:
+    """The run's notes and the overlay pictures."""
+    L = ["", "## Notes", ""]
     L += [f"- {n}" for n in m["notes"]] or ["- none"]
     if overlays:
         L += ["", "## Overlays", "",
@@ -99,7 +126,7 @@ def _write_report(path: Path, m: dict, cfg: EvalConfig, overlays: list[Path], sk
               "size with the image K). Contact sheet: `overlays.png`.", ""]
         L += [f"- `overlays/{p.name}`" for p in overlays]
         L += ["", "![overlays](overlays.png)"]
-    atomic_write_text(path, "\n".join(L) + "\n")
+    return L
 
 
 def _json_safe(x):

@@ -39,53 +39,89 @@ def run(cfg: EvalConfig) -> dict:
         return _run(cfg, out)
 
 
-def _run(cfg: EvalConfig, out: Path) -> dict:
-    from ..metrics.scores import add_s_recall, evaluate_split
+class _MetricRenderer:
+    """The renderer of VSD and the overlays, built on first use from the metric meshes (None
+    without meshes) unless the estimator's is handed over (``value``)."""
 
+    def __init__(self, meshes, variant: str):
+        self.meshes, self.variant, self.value = meshes, variant, None
+
+    def get(self):
+        if self.value is None:
+            from ..render import FeatureRenderer
+
+            self.value = FeatureRenderer(self.meshes, variant=self.variant) if self.meshes else None
+        return self.value
+
+
+def _run(cfg: EvalConfig, out: Path) -> dict:
     split = load_split(cfg)
     notes = list(split["notes"])
     skipped: Counter = Counter()
     skipped_detail: list[str] = []
     models, meshes = metric_models(cfg.dataset, split["obj_ids"], cfg.max_sym_disc_step)
     _count_gt_without_model(cfg, split, skipped, skipped_detail, notes)
-
-    renderer = None
-
-    def metric_renderer():
-        nonlocal renderer
-        if renderer is None:
-            from ..render import FeatureRenderer
-
-            renderer = FeatureRenderer(meshes, variant=cfg.variant) if meshes else None
-        return renderer
-
+    renderer = _MetricRenderer(meshes, cfg.variant)
     stage_names: list[str] = []
-    timing = {"time_per_image_s": None, "time_per_object_s": None, "timings": {},
-              "timings_per_image_ms": {}, "timings_per_object_id": {}}
     if cfg.checkpoint:
-        est, boxes, stage_names, recs, _ = _run_model(cfg, split, out, skipped, notes)
+        est, boxes, stage_names, rows, timing = _model_mode(cfg, split, out, skipped,
+                                                            skipped_detail, notes)
         if not est.mesh_less:
-            renderer = est.renderer  # the dataset meshes of the evaluated objects
+            renderer.value = est.renderer  # the dataset meshes of the evaluated objects
         method = cfg.method
-        rows, errors = bop.load_results_csv(out / "results.csv")
-        if errors:
-            skipped["malformed_row"] += len(errors)
-            skipped_detail += errors
-        timing = _timing_summary(recs, est.stage_names() + [f"render_{k}" for k in
-                                                            range(1, cfg.n_iters + 1)])
-        timing["num_images"] = len(recs)
-        notes.append("time = pose estimation of the whole image (crops, network, renders"
-                     + (", PnP" if method == "pnp" else "") + "); image loading and the detector "
-                     "are not included")
     else:
         method, boxes = "results", "n/a (results mode: the boxes of the method that wrote the CSV)"
         rows, timing = score_results_file(cfg, split, out, skipped, skipped_detail, notes)
-    # ---- scoring
+    res, stages = _score(cfg, split, out, rows, models, renderer, stage_names, method, notes)
+    metrics = {k: res[k] for k in METRIC_KEYS}
+    metrics.update(timing)
+    metrics.update(boxes=boxes, method=method, skipped=dict(sorted(skipped.items())),
+                   stages=stages, dataset=cfg.dataset, split=cfg.split,
+                   checkpoint=cfg.checkpoint or None, results_file=cfg.results or None,
+                   per_object={str(o): {k: po[k] for k in METRIC_KEYS if k in po}
+                               for o, po in res.get("per_object", {}).items()})
+    # ---- overlays (the final rows), report
+    overlay_paths = []
+    if cfg.n_overlays and split["images"]:
+        r_ov = renderer.get()
+        if r_ov is not None:
+            overlay_paths = _overlays(cfg, split, rows, r_ov, out, notes)
+    metrics["notes"] = notes
+    metrics["skipped_details"] = skipped_detail[:100]
+    atomic_write_text(out / "metrics.json", json.dumps(_json_safe(metrics), indent=1) + "\n")
+    _write_report(out / "report.md", metrics, cfg, overlay_paths, skipped_detail)
+    return metrics
+
+
+def _model_mode(cfg: EvalConfig, split: dict, out: Path, skipped: Counter, skipped_detail: list,
+                notes: list):
+    """Model mode: run the estimator (:func:`_run_model`), read back its results.csv; returns
+    ``(estimator, boxes label, stage names, rows, timing summary)``."""
+    est, boxes, stage_names, recs, _ = _run_model(cfg, split, out, skipped, notes)
+    rows, errors = bop.load_results_csv(out / "results.csv")
+    if errors:
+        skipped["malformed_row"] += len(errors)
+        skipped_detail += errors
+    timing = _timing_summary(recs, est.stage_names() + [f"render_{k}" for k in
+                                                        range(1, cfg.n_iters + 1)])
+    timing["num_images"] = len(recs)
+    notes.append("time = pose estimation of the whole image (crops, network, renders"
+                 + (", PnP" if cfg.method == "pnp" else "") + "); image loading and the detector "
+                 "are not included")
+    return est, boxes, stage_names, rows, timing
+
+
+def _score(cfg: EvalConfig, split: dict, out: Path, rows, models, renderer: _MetricRenderer,
+           stage_names: list, method: str, notes: list):
+    """Scoring: the split's metrics (VSD where there is depth) and ADD(-S) 0.1d of each
+    intermediate stage; returns ``(evaluate_split's dict, stages)``."""
+    from ..metrics.scores import add_s_recall, evaluate_split
+
     want_vsd = bool(cfg.vsd)
     if not cfg.vsd:
         notes.append("VSD off (vsd=false): ar is the mean of ar_mssd and ar_mspd")
     cameras, has_depth = _cameras(cfg, split, want_vsd, notes)
-    rend = metric_renderer() if has_depth else None
+    rend = renderer.get() if has_depth else None
     gts_mm = _gts_mm(split["gts"])
     width = _image_width(cfg, split)
     res = evaluate_split(split["targets"], gts_mm, _rows_mm(rows), models, cameras, width,
@@ -100,25 +136,7 @@ def _run(cfg: EvalConfig, out: Path) -> dict:
         stages[n] = add_s_recall(split["targets"], gts_mm, _rows_mm(srows), models)["add_s_0.1d"]
     if method == "pnp":
         stages["pnp"] = res["add_s_0.1d"]
-    metrics = {k: res[k] for k in METRIC_KEYS}
-    metrics.update(timing)
-    metrics.update(boxes=boxes, method=method, skipped=dict(sorted(skipped.items())),
-                   stages=stages, dataset=cfg.dataset, split=cfg.split,
-                   checkpoint=cfg.checkpoint or None, results_file=cfg.results or None,
-                   per_object={str(o): {k: po[k] for k in METRIC_KEYS if k in po}
-                               for o, po in res.get("per_object", {}).items()})
-    # ---- overlays (the final rows), report
-    overlay_paths = []
-    if cfg.n_overlays and split["images"]:
-        r_ov = metric_renderer()
-        if r_ov is not None:
-            overlay_paths = _overlays(cfg, split, rows, r_ov, out, notes)
-    metrics["notes"] = notes
-    metrics["skipped_details"] = skipped_detail[:100]
-    atomic_write_text(out / "metrics.json", json.dumps(_json_safe(metrics), indent=1) + "\n")
-    _write_report(out / "report.md", metrics, cfg, overlay_paths, skipped_detail)
-    return metrics
-
+    return res, stages
 
 
 def _count_gt_without_model(cfg: EvalConfig, split: dict, skipped: Counter, skipped_detail: list,

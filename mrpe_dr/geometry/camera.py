@@ -28,7 +28,7 @@ import cv2
 import numpy as np
 import torch
 
-from .rotations import _check_last
+from .checks import check_last
 
 __all__ = [
     "transform_points",
@@ -53,9 +53,9 @@ def transform_points(p: torch.Tensor, R: torch.Tensor, t: torch.Tensor) -> torch
     Returns:
         (..., N, 3) camera-frame points.
     """
-    _check_last(p, (3,), "p")
-    _check_last(R, (3, 3), "R")
-    _check_last(t, (3,), "t")
+    check_last(p, (3,), "p")
+    check_last(R, (3, 3), "R")
+    check_last(t, (3,), "t")
     return p @ R.transpose(-1, -2) + t[..., None, :]
 
 
@@ -69,8 +69,8 @@ def project_camera_points(x: torch.Tensor, K: torch.Tensor, eps: float = 1e-9) -
     Returns:
         (..., N, 2) ``(u, v)``; ``floor`` gives the pixel index.
     """
-    _check_last(x, (3,), "x")
-    _check_last(K, (3, 3), "K")
+    check_last(x, (3,), "x")
+    check_last(K, (3, 3), "K")
     h = x @ K.transpose(-1, -2)
     return h[..., :2] / h[..., 2:].clamp_min(eps)
 
@@ -82,6 +82,12 @@ def project_points(p: torch.Tensor, K: torch.Tensor, R: torch.Tensor, t: torch.T
         p: (..., N, 3) object-frame points; K, R: (..., 3, 3); t: (..., 3).
     Returns:
         (..., N, 2) continuous pixel coordinates (``u = fx X / Z + cx``, edge convention).
+
+    Example:
+        >>> import torch
+        >>> K = torch.tensor([[500.0, 0, 320], [0, 500, 240], [0, 0, 1]])
+        >>> project_points(torch.tensor([[0.1, 0.0, 0.0]]), K, torch.eye(3), torch.tensor([0.0, 0, 1]))
+        tensor([[370., 240.]])
     """
     return project_camera_points(transform_points(p, R, t), K)
 
@@ -96,8 +102,8 @@ def backproject(uv: torch.Tensor, z: torch.Tensor, K: torch.Tensor) -> torch.Ten
     Returns:
         (..., N, 3).
     """
-    _check_last(uv, (2,), "uv")
-    _check_last(K, (3, 3), "K")
+    check_last(uv, (2,), "uv")
+    check_last(K, (3, 3), "K")
     if z.shape != uv.shape[:-1]:
         z = z.expand(uv.shape[:-1])
     h = torch.cat((uv, torch.ones_like(uv[..., :1])), dim=-1)
@@ -118,8 +124,8 @@ def object_ray_directions(R: torch.Tensor, K: torch.Tensor, height: int, width: 
     Returns:
         (..., 3, height, width) unit vectors, dtype of ``R``.
     """
-    _check_last(R, (3, 3), "R")
-    _check_last(K, (3, 3), "K")
+    check_last(R, (3, 3), "R")
+    check_last(K, (3, 3), "K")
     v, u = torch.meshgrid(torch.arange(height, dtype=R.dtype, device=R.device) + 0.5,
                           torch.arange(width, dtype=R.dtype, device=R.device) + 0.5, indexing="ij")
     h = torch.stack((u, v, torch.ones_like(u)), dim=-1).reshape(-1, 3)  # (HW, 3)
@@ -155,9 +161,14 @@ def crop_box_from_bbox(bbox_xywh, scale: float = 1.5):
     Returns:
         (..., 4) ``(x0, y0, side, side)`` with ``side = scale * max(w, h)``, centred on the box
         centre ``(x + w / 2, y + h / 2)``. Same kind (torch / numpy) as the input.
+
+    Example:
+        >>> import numpy as np
+        >>> crop_box_from_bbox(np.array([100.0, 50.0, 40.0, 20.0]), scale=1.5)
+        array([90., 30., 60., 60.])
     """
     b, was_np = _as_torch(bbox_xywh, "bbox_xywh")
-    _check_last(b, (4,), "bbox_xywh")
+    check_last(b, (4,), "bbox_xywh")
     if not scale > 0:
         raise ValueError(f"scale must be > 0, got {scale}")
     x, y, w, h = b.unbind(-1)
@@ -194,11 +205,21 @@ def crop_intrinsics(K, crop_box, out_size):
             ``(out_w, out_h)``. Torch or numpy (the result follows ``K``).
     Returns:
         (..., 3, 3).
+
+    Example:
+        A 128x128 box at (256, 176) of a 640x480 image, resized to the 64x64 feature grid:
+
+        >>> import numpy as np
+        >>> K = np.array([[500.0, 0, 320], [0, 500, 240], [0, 0, 1]])
+        >>> crop_intrinsics(K, np.array([256.0, 176, 128, 128]), 64)
+        array([[250.,   0.,  32.],
+               [  0., 250.,  32.],
+               [  0.,   0.,   1.]])
     """
     Kt, k_np = _as_torch(K, "K")
     bt, _ = _as_torch(crop_box, "crop_box")
-    _check_last(Kt, (3, 3), "K")
-    _check_last(bt, (4,), "crop_box")
+    check_last(Kt, (3, 3), "K")
+    check_last(bt, (4,), "crop_box")
     bt = bt.to(Kt.dtype)
     ow, oh = _out_wh(out_size)
     x0, y0, w, h = bt.unbind(-1)

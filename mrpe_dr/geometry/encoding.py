@@ -90,6 +90,12 @@ def positional_encoding(x: torch.Tensor, n_freqs: int = 5) -> torch.Tensor:
         n_freqs: N >= 1.
     Returns:
         (..., 2 D N).
+
+    Example:
+        >>> import torch
+        >>> g = positional_encoding(torch.tensor([0.5, 0.0, -0.5]), n_freqs=1)  # sin, cos of pi x
+        >>> g.round(decimals=4) + 0.0
+        tensor([ 1.,  0., -1.,  0.,  1.,  0.])
     """
     if not isinstance(x, torch.Tensor) or x.dim() < 1:
         raise ValueError("x must be a torch.Tensor of shape (..., D)")

@@ -24,7 +24,7 @@ from __future__ import annotations
 
 import torch
 
-from .rotations import _check_last
+from .checks import check_last
 
 __all__ = ["grid_pixels", "grid_points_camera", "grid_loss"]
 
@@ -57,8 +57,8 @@ def grid_points_camera(K: torch.Tensor, crop_size: float, t_gt: torch.Tensor, ra
     Returns:
         (..., n_z * n_xy * n_xy, 3).
     """
-    _check_last(K, (3, 3), "K")
-    _check_last(t_gt, (3,), "t_gt")
+    check_last(K, (3, 3), "K")
+    check_last(t_gt, (3,), "t_gt")
     if int(n_z) != n_z or n_z < 1:
         raise ValueError(f"n_z must be a positive integer, got {n_z}")
     uv = grid_pixels(crop_size, n_xy, dtype=K.dtype, device=K.device)  # (P, 2)
@@ -84,9 +84,9 @@ def grid_loss(R: torch.Tensor, t: torch.Tensor, R_gt: torch.Tensor, t_gt: torch.
     Returns:
         (...) loss per pose.
     """
-    _check_last(R, (3, 3), "R")
-    _check_last(R_gt, (3, 3), "R_gt")
-    _check_last(t, (3,), "t")
+    check_last(R, (3, 3), "R")
+    check_last(R_gt, (3, 3), "R_gt")
+    check_last(t, (3,), "t")
     diameter = _as_tensor_like(diameter, t)
     if bool((diameter <= 0).any()):
         raise ValueError("diameter must be > 0")

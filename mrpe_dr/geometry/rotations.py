@@ -30,6 +30,8 @@ from __future__ import annotations
 
 import torch
 
+from .checks import check_last
+
 __all__ = [
     "IDENTITY_6D",
     "rotation_6d_to_matrix",
@@ -48,14 +50,6 @@ __all__ = [
 IDENTITY_6D: tuple[float, ...] = (1.0, 0.0, 0.0, 0.0, 1.0, 0.0)
 
 
-def _check_last(x: torch.Tensor, shape: tuple[int, ...], name: str) -> None:
-    if not isinstance(x, torch.Tensor):
-        raise TypeError(f"{name} must be a torch.Tensor, got {type(x).__name__}")
-    if x.dim() < len(shape) or tuple(x.shape[-len(shape):]) != shape:
-        raise ValueError(f"{name} must have shape (..., {', '.join(map(str, shape))}), "
-                         f"got {tuple(x.shape)}")
-
-
 def _normalize(v: torch.Tensor, eps: float) -> torch.Tensor:
     """``v / max(|v|, eps)`` along the last dim, gradient-safe at 0. (..., n) -> (..., n)."""
     n = torch.sqrt((v * v).sum(-1, keepdim=True).clamp_min(eps * eps))
@@ -70,8 +64,18 @@ def rotation_6d_to_matrix(d6: torch.Tensor, eps: float = 1e-8) -> torch.Tensor:
         eps: floor on the norms (a degenerate input gives a finite but meaningless result).
     Returns:
         (..., 3, 3) rotation matrices with columns ``b1, b2, b3``.
+
+    Example:
+        >>> import torch
+        >>> rotation_6d_to_matrix(torch.tensor(IDENTITY_6D))
+        tensor([[1., 0., 0.],
+                [0., 1., 0.],
+                [0., 0., 1.]])
+        >>> R = rotation_6d_to_matrix(torch.tensor([2.0, 0, 0, 1, 1, 0]))  # Gram-Schmidt
+        >>> R[:, 1]
+        tensor([0., 1., 0.])
     """
-    _check_last(d6, (6,), "d6")
+    check_last(d6, (6,), "d6")
     a1, a2 = d6[..., :3], d6[..., 3:]
     b1 = _normalize(a1, eps)
     b2 = _normalize(a2 - (b1 * a2).sum(-1, keepdim=True) * b1, eps)
@@ -83,8 +87,13 @@ def matrix_to_rotation_6d(R: torch.Tensor) -> torch.Tensor:
     """Rotation matrix -> 6D (first two columns). (..., 3, 3) -> (..., 6).
 
     Exact inverse of :func:`rotation_6d_to_matrix` on SO(3).
+
+    Example:
+        >>> import torch
+        >>> matrix_to_rotation_6d(torch.eye(3))
+        tensor([1., 0., 0., 0., 1., 0.])
     """
-    _check_last(R, (3, 3), "R")
+    check_last(R, (3, 3), "R")
     return torch.cat((R[..., :, 0], R[..., :, 1]), dim=-1)
 
 
@@ -105,9 +114,15 @@ def geodesic_distance(R1: torch.Tensor, R2: torch.Tensor, eps: float = 1e-7) -> 
         R1, R2: (..., 3, 3), broadcastable.
     Returns:
         (...) radians in ``[0, pi]``.
+
+    Example:
+        >>> import math, torch
+        >>> Rz = axis_angle_to_matrix(torch.tensor([0.0, 0.0, math.pi / 2]))
+        >>> round(math.degrees(float(geodesic_distance(torch.eye(3), Rz))), 3)
+        90.0
     """
-    _check_last(R1, (3, 3), "R1")
-    _check_last(R2, (3, 3), "R2")
+    check_last(R1, (3, 3), "R1")
+    check_last(R2, (3, 3), "R2")
     return torch.acos(_cos_angle(R1, R2).clamp(-1.0 + eps, 1.0 - eps))
 
 
@@ -124,8 +139,8 @@ def geodesic_distance_safe(R1: torch.Tensor, R2: torch.Tensor, eps: float = 1e-2
     Returns:
         (...) radians in ``[0, pi]``.
     """
-    _check_last(R1, (3, 3), "R1")
-    _check_last(R2, (3, 3), "R2")
+    check_last(R1, (3, 3), "R1")
+    check_last(R2, (3, 3), "R2")
     R = R1.transpose(-1, -2) @ R2
     w = torch.stack((R[..., 2, 1] - R[..., 1, 2], R[..., 0, 2] - R[..., 2, 0],
                      R[..., 1, 0] - R[..., 0, 1]), dim=-1)
@@ -152,7 +167,7 @@ def axis_angle_to_matrix(aa: torch.Tensor) -> torch.Tensor:
     Returns:
         (..., 3, 3).
     """
-    _check_last(aa, (3,), "aa")
+    check_last(aa, (3,), "aa")
     th2 = (aa * aa).sum(-1)
     small = th2 < 1e-6
     th = torch.sqrt(torch.where(small, torch.ones_like(th2), th2))
@@ -171,7 +186,7 @@ def matrix_to_axis_angle(R: torch.Tensor) -> torch.Tensor:
     Goes through the unit quaternion (Shepperd's method: the largest of the four candidate
     components is used, so it is stable everywhere, ``theta = pi`` included).
     """
-    _check_last(R, (3, 3), "R")
+    check_last(R, (3, 3), "R")
     m00, m11, m22 = R[..., 0, 0], R[..., 1, 1], R[..., 2, 2]
     # four times the squares of (w, x, y, z)
     q_abs4 = torch.stack((1 + m00 + m11 + m22, 1 + m00 - m11 - m22, 1 - m00 + m11 - m22,
@@ -227,7 +242,7 @@ def ray_rotation(t: torch.Tensor, eps: float = 1e-12) -> torch.Tensor:
     Returns:
         (..., 3, 3).
     """
-    _check_last(t, (3,), "t")
+    check_last(t, (3,), "t")
     d = _normalize(t, eps)
     dx, dy, c = d.unbind(-1)
     v = torch.stack((-dy, dx, torch.zeros_like(dx)), dim=-1)
@@ -242,12 +257,12 @@ def ray_rotation(t: torch.Tensor, eps: float = 1e-12) -> torch.Tensor:
 
 def egocentric_to_allocentric(R: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
     """``R_allo = R_ray(t)^T R_ego``. R (..., 3, 3), t (..., 3) -> (..., 3, 3)."""
-    _check_last(R, (3, 3), "R")
+    check_last(R, (3, 3), "R")
     return ray_rotation(t).transpose(-1, -2) @ R
 
 
 def allocentric_to_egocentric(R_allo: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
     """``R_ego = R_ray(t) R_allo``. R_allo (..., 3, 3), t (..., 3) -> (..., 3, 3)."""
-    _check_last(R_allo, (3, 3), "R_allo")
+    check_last(R_allo, (3, 3), "R_allo")
     return ray_rotation(t) @ R_allo
 

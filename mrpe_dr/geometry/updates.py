@@ -44,7 +44,8 @@ from __future__ import annotations
 import torch
 
 from .camera import focal_mean
-from .rotations import (IDENTITY_6D, _check_last, allocentric_to_egocentric,
+from .checks import check_last
+from .rotations import (IDENTITY_6D, allocentric_to_egocentric,
                         egocentric_to_allocentric, matrix_to_rotation_6d, rotation_6d_to_matrix)
 
 __all__ = ["IDENTITY_6D", "untangled_update", "untangled_update_target", "plain_update",
@@ -58,12 +59,12 @@ def _check_crop_size(crop_size) -> float:
 
 
 def _check_inputs(v_rot, v_xyz, R, t, Ks):
-    _check_last(v_rot, (6,), "v_rot")
-    _check_last(v_xyz, (3,), "v_xyz")
-    _check_last(R, (3, 3), "R")
-    _check_last(t, (3,), "t")
+    check_last(v_rot, (6,), "v_rot")
+    check_last(v_xyz, (3,), "v_xyz")
+    check_last(R, (3, 3), "R")
+    check_last(t, (3,), "t")
     for name, K in Ks.items():
-        _check_last(K, (3, 3), name)
+        check_last(K, (3, 3), name)
 
 
 def untangled_update(v_rot: torch.Tensor, v_xyz: torch.Tensor, R_r: torch.Tensor, t_r: torch.Tensor,
@@ -106,8 +107,8 @@ def untangled_update_target(R_q: torch.Tensor, t_q: torch.Tensor, R_r: torch.Ten
     Returns:
         ``(v_rot (..., 6), v_xyz (..., 3))``.
     """
-    _check_last(R_q, (3, 3), "R_q")
-    _check_last(t_q, (3,), "t_q")
+    check_last(R_q, (3, 3), "R_q")
+    check_last(t_q, (3,), "t_q")
     _check_inputs(torch.zeros(6), torch.zeros(3), R_r, t_r, {"K_r": K_r, "K_q": K_q})
     cs = _check_crop_size(crop_size_q)
     v_z = (t_q[..., 2] / t_r[..., 2]) * (focal_mean(K_r) / focal_mean(K_q)) - 1.0
@@ -142,8 +143,8 @@ def plain_update(v_rot: torch.Tensor, v_xyz: torch.Tensor, R: torch.Tensor, t: t
 def plain_update_target(R_new: torch.Tensor, t_new: torch.Tensor, R: torch.Tensor, t: torch.Tensor,
                         K: torch.Tensor, crop_size: int | float):
     """The ``(v_rot, v_xyz)`` for which :func:`plain_update` maps ``(R, t)`` to ``(R_new, t_new)``."""
-    _check_last(R_new, (3, 3), "R_new")
-    _check_last(t_new, (3,), "t_new")
+    check_last(R_new, (3, 3), "R_new")
+    check_last(t_new, (3,), "t_new")
     _check_inputs(torch.zeros(6), torch.zeros(3), R, t, {"K": K})
     cs = _check_crop_size(crop_size)
     v_z = t_new[..., 2:3] / t[..., 2:3] - 1.0

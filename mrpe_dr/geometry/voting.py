@@ -15,7 +15,8 @@ from __future__ import annotations
 
 import torch
 
-from .rotations import _check_last, geodesic_distance_safe
+from .checks import check_last
+from .rotations import geodesic_distance_safe
 
 __all__ = ["rotation_medoid_scores", "translation_medoid_scores", "medoid_rotation_index",
            "medoid_translation_index", "medoid_rotation", "medoid_translation", "medoid_pose"]
@@ -28,7 +29,7 @@ def _check_m(x: torch.Tensor, k: int, name: str) -> None:
 
 def rotation_medoid_scores(R: torch.Tensor) -> torch.Tensor:
     """``d_R^i``, the sum of geodesic distances (radians) to the other candidates. (..., M, 3, 3) -> (..., M)."""
-    _check_last(R, (3, 3), "R")
+    check_last(R, (3, 3), "R")
     _check_m(R, 2, "R")
     d = geodesic_distance_safe(R[..., :, None, :, :], R[..., None, :, :, :])  # (..., M, M)
     M = R.shape[-3]
@@ -38,7 +39,7 @@ def rotation_medoid_scores(R: torch.Tensor) -> torch.Tensor:
 
 def translation_medoid_scores(t: torch.Tensor) -> torch.Tensor:
     """``d_t^i``, the sum of L2 distances to the other candidates. (..., M, 3) -> (..., M)."""
-    _check_last(t, (3,), "t")
+    check_last(t, (3,), "t")
     _check_m(t, 1, "t")
     diff = t[..., :, None, :] - t[..., None, :, :]
     return torch.sqrt((diff * diff).sum(-1).clamp_min(1e-30)).sum(-1)  # clamp: finite grad at i = k
@@ -79,8 +80,8 @@ def medoid_pose(R: torch.Tensor, t: torch.Tensor):
     Returns:
         ``(R_m (..., 3, 3), t_m (..., 3), idx_R (...), idx_t (...))``.
     """
-    _check_last(R, (3, 3), "R")
-    _check_last(t, (3,), "t")
+    check_last(R, (3, 3), "R")
+    check_last(t, (3,), "t")
     if R.shape[:-2] != t.shape[:-1]:
         raise ValueError(f"R {tuple(R.shape)} and t {tuple(t.shape)} must have the same (..., M) dims")
     i_R, i_t = medoid_rotation_index(R), medoid_translation_index(t)

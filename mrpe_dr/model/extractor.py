@@ -119,7 +119,7 @@ def geo_channels(feature: str, n_freqs: int) -> int:
         raise ValueError(f"unknown geometric feature {feature!r} (expected one of {list(FEATURE_TYPES)})")
     return {"pe": 6 * n_freqs, "xyz": 3, "xyz_ray": 6, "pe_ray": 12 * n_freqs, "rgb": 3}[feature]
 
-_PRESETS = {
+BACKBONE_PRESETS = {
     # backbone: (depths, widths, decoder_widths)
     "resnet": ((2, 2, 2, 2), (32, 64, 96, 128), (128, 128, 64, 64, 48, 48)),
     "resnet34": ((3, 4, 6, 3), (64, 128, 256, 512), (256, 256, 256, 256, 128, 128)),
@@ -178,13 +178,14 @@ class ExtractorConfig:
     def validate(self) -> None:
         """Raise ValueError naming the key for an invalid combination (called by the config loader
         and by ``FeatureExtractor``)."""
-        if self.backbone not in _PRESETS:
-            raise ValueError(f"key 'backbone': expected one of {list(_PRESETS)}, got {self.backbone!r}")
+        if self.backbone not in BACKBONE_PRESETS:
+            raise ValueError(f"key 'backbone': expected one of {list(BACKBONE_PRESETS)}, "
+                             f"got {self.backbone!r}")
         if self.feature not in FEATURE_TYPES:
             raise ValueError(f"key 'feature': expected one of {list(FEATURE_TYPES)}, got {self.feature!r}")
         d, w, dw = self.resolved()
         if self.backbone in _FIXED:
-            pd, pw, _ = _PRESETS[self.backbone]
+            pd, pw, _ = BACKBONE_PRESETS[self.backbone]
             if tuple(d) != pd or tuple(w) != pw:
                 raise ValueError(f"key 'depths'/'widths': backbone {self.backbone!r} is fixed to "
                                  f"depths {list(pd)}, widths {list(pw)}; use 'resnet'/'convnext'")
@@ -214,7 +215,7 @@ class ExtractorConfig:
 
     def resolved(self) -> tuple[tuple[int, ...], tuple[int, ...], tuple[int, ...]]:
         """(depths, widths, decoder_widths) with the backbone's presets filled in."""
-        pd, pw, pdw = _PRESETS.get(self.backbone, _PRESETS["resnet"])
+        pd, pw, pdw = BACKBONE_PRESETS.get(self.backbone, BACKBONE_PRESETS["resnet"])
         return (self.depths or pd, self.widths or pw, self.decoder_widths or pdw)
 
     @property

@@ -197,6 +197,47 @@ def taubin_smooth(mesh: trimesh.Trimesh, iterations: int = 10, lamb: float = 0.5
     return trimesh.Trimesh(v, np.asarray(mesh.faces), process=False)
 
 
+def _axis_quads(F, inside, a: int, C, vsum, vcnt):
+    """The quads of the sign-changing edges along axis ``a`` (oriented outward), their crossing
+    points accumulated into the 4 cells around each edge (``vsum`` / ``vcnt``, in place); None
+    without a crossing."""
+    unit = np.eye(3, dtype=np.int64)
+    # edges along axis a between sample idx and idx + e_a
+    sl0 = [slice(None)] * 3
+    sl1 = [slice(None)] * 3
+    sl0[a] = slice(0, -1)
+    sl1[a] = slice(1, None)
+    f0, f1 = F[tuple(sl0)], F[tuple(sl1)]
+    in0, in1 = inside[tuple(sl0)], inside[tuple(sl1)]
+    cross = in0 != in1
+    idx = np.argwhere(cross)  # (E, 3) lower sample of each crossing edge
+    if len(idx) == 0:
+        return None
+    a0, a1 = f0[cross], f1[cross]
+    frac = np.clip(a0 / (a0 - a1), 0.0, 1.0)
+    pos = (idx + frac[:, None] * unit[a]).astype(np.float64)  # in sample index units
+    # the 4 cells sharing this edge: offsets -1/0 in the two other axes
+    b1, b2 = [x for x in range(3) if x != a]
+    cells = []
+    for o1, o2 in ((-1, -1), (0, -1), (0, 0), (-1, 0)):
+        c = idx.copy()
+        c[:, b1] += o1
+        c[:, b2] += o2
+        cells.append(c)
+    lin = [np.ravel_multi_index(c.T, C) for c in cells]
+    for li in lin:
+        np.add.at(vsum, li, pos)
+        np.add.at(vcnt, li, 1.0)
+    q = np.stack(lin, axis=1)  # CCW around +a in the (b1, b2) plane
+    # the right-hand order (b1, b2) gives normal +a when b1 x b2 = +a (true for a=0,1,2 with
+    # (b1, b2) = (1, 2), (0, 2), (0, 1)? (0, 2) gives -y) -> fix the sign per axis
+    sign = 1 if a != 1 else -1
+    outward_pos = in0[cross]  # inside at the lower end -> surface normal points +a
+    flip = outward_pos != (sign > 0)
+    q[flip] = q[flip][:, ::-1]
+    return q
+
+
 def occupancy_to_mesh(occ, bounds, smooth_iterations: int = 0) -> trimesh.Trimesh:
     """Closed surface of an occupancy grid (bool) or of a field's zero level (float, > 0 inside).
 
@@ -231,43 +272,8 @@ def occupancy_to_mesh(occ, bounds, smooth_iterations: int = 0) -> trimesh.Trimes
     ncell = int(np.prod(C))
     vsum = np.zeros((ncell, 3))
     vcnt = np.zeros(ncell)
-    quads = []
-    unit = np.eye(3, dtype=np.int64)
-    for a in range(3):
-        # edges along axis a between sample idx and idx + e_a
-        sl0 = [slice(None)] * 3
-        sl1 = [slice(None)] * 3
-        sl0[a] = slice(0, -1)
-        sl1[a] = slice(1, None)
-        f0, f1 = F[tuple(sl0)], F[tuple(sl1)]
-        in0, in1 = inside[tuple(sl0)], inside[tuple(sl1)]
-        cross = in0 != in1
-        idx = np.argwhere(cross)  # (E, 3) lower sample of each crossing edge
-        if len(idx) == 0:
-            continue
-        a0, a1 = f0[cross], f1[cross]
-        frac = np.clip(a0 / (a0 - a1), 0.0, 1.0)
-        pos = (idx + frac[:, None] * unit[a]).astype(np.float64)  # in sample index units
-        # the 4 cells sharing this edge: offsets -1/0 in the two other axes
-        b1, b2 = [x for x in range(3) if x != a]
-        cells = []
-        for o1, o2 in ((-1, -1), (0, -1), (0, 0), (-1, 0)):
-            c = idx.copy()
-            c[:, b1] += o1
-            c[:, b2] += o2
-            cells.append(c)
-        lin = [np.ravel_multi_index(c.T, C) for c in cells]
-        for li in lin:
-            np.add.at(vsum, li, pos)
-            np.add.at(vcnt, li, 1.0)
-        q = np.stack(lin, axis=1)  # CCW around +a in the (b1, b2) plane
-        # the right-hand order (b1, b2) gives normal +a when b1 x b2 = +a (true for a=0,1,2 with
-        # (b1, b2) = (1, 2), (0, 2), (0, 1)? (0, 2) gives -y) -> fix the sign per axis
-        sign = 1 if a != 1 else -1
-        outward_pos = in0[cross]  # inside at the lower end -> surface normal points +a
-        flip = outward_pos != (sign > 0)
-        q[flip] = q[flip][:, ::-1]
-        quads.append(q)
+    quads = [q for q in (_axis_quads(F, inside, a, C, vsum, vcnt) for a in range(3))
+             if q is not None]
     quads = np.concatenate(quads, axis=0)
     used = np.unique(quads)
     remap = -np.ones(ncell, dtype=np.int64)

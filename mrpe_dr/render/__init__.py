@@ -22,7 +22,7 @@ import mrpe_dr  # noqa: F401  (selects a usable libLLVM before Dr.Jit is importe
 
 __all__ = ["DEFAULT_VARIANT", "SUPPORTED_VARIANTS", "VariantError", "set_variant", "ensure_variant", "variant",
            "variant_problem",
-           "FeatureRenderer", "SurfaceColors", "mitsuba_mesh", "build_scene", "object_scene_dict"]
+           "FeatureRenderer", "SurfaceColors"]
 
 DEFAULT_VARIANT = "llvm_ad_rgb"
 SUPPORTED_VARIANTS = ("llvm_ad_rgb", "cuda_ad_rgb")
@@ -106,17 +106,8 @@ def ensure_variant(name: str | None = None) -> str:
     return set_variant(_activate(name))
 
 
-def __getattr__(attr: str):
-    if attr == "FeatureRenderer":
-        from .features import FeatureRenderer
-
-        return FeatureRenderer
-    if attr == "SurfaceColors":
-        from .colors import SurfaceColors
-
-        return SurfaceColors
-    if attr in ("mitsuba_mesh", "build_scene", "object_scene_dict"):
-        from . import scene
-
-        return getattr(scene, attr)
-    raise AttributeError(f"module 'mrpe_dr.render' has no attribute {attr!r}")
+# the classes the training and inference loops use (numpy / torch only at import; Mitsuba is
+# imported when one is built). The scene helpers are in :mod:`.scene`, whose import sets the
+# variant.
+from .colors import SurfaceColors  # noqa: E402
+from .features import FeatureRenderer  # noqa: E402

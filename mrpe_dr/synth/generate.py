@@ -100,12 +100,6 @@ from .layout import Layout, Placed, SceneSampler
 from .objects import SynthObject, floor_mesh, load_objects, make_distractor_bank
 from .scene import MitsubaScene
 
-# importable from here as before, though not in __all__ (the tests use the private ones)
-from .appearance import env_texture, floor_texture  # noqa: F401
-from .engine import _Engine  # noqa: F401
-from .layout import _random_rotation, _rot_z, look_at  # noqa: F401
-from .objects import _prepare  # noqa: F401
-
 __all__ = [
     "CameraConfig", "RenderConfig", "PbrConfig", "TestConfig", "SynthConfig", "SynthError",
     "SynthObject", "Layout", "Placed", "load_objects", "make_distractor_bank", "floor_mesh",

@@ -17,6 +17,7 @@ import torch
 
 from eval_testlib import K, N_TARGETS, TEST_LAYOUT, gt_rows, make_checkpoint
 from mrpe_dr import eval as ev
+from mrpe_dr.eval.data import _cameras, _render_depth_fn
 from mrpe_dr.checkpoint import CheckpointError
 from mrpe_dr.data import bop
 from mrpe_dr.geometry.camera import crop_box_from_bbox, crop_intrinsics
@@ -393,9 +394,9 @@ def test_vsd_inputs_test_depth_and_model_depth_agree_in_mm(tiny_ds):
     cfg = ev.EvalConfig(dataset=root, out="x")
     split = ev.load_split(cfg)
     notes = []
-    cams, has_depth = ev._cameras(cfg, split, True, notes)
+    cams, has_depth = _cameras(cfg, split, True, notes)
     assert has_depth and notes == []
-    render_depth = ev._render_depth_fn(FeatureRenderer(tiny_ds["meshes"]))
+    render_depth = _render_depth_fn(FeatureRenderer(tiny_ds["meshes"]))
     g = split["gts"][(1, 2)][0]
     depth_test = cams[(1, 2)]["depth"]()
     d_model = render_depth(g["obj_id"], g["R"], g["t"] * 1000.0, K, 120, 160)

@@ -78,7 +78,8 @@ def _setup(tiny_ds, tiny_ckpt):
     from mrpe_dr.checkpoint import build_model, load_checkpoint
     from mrpe_dr.data.dataset import QueryCropDataset, collate
     from mrpe_dr.render import FeatureRenderer
-    from mrpe_dr.train import load_meshes, reference_bank
+    from mrpe_dr.data.meshes import load_meshes
+    from mrpe_dr.refs.bank import reference_bank
 
     ck = load_checkpoint(tiny_ckpt)
     net = build_model(ck)

@@ -17,6 +17,9 @@ import mrpe_dr  # noqa: F401  (select a usable libLLVM before Mitsuba / Dr.Jit)
 from mrpe_dr.config import ConfigError, load_config
 from mrpe_dr.data import bop
 from mrpe_dr.synth import generate as G
+from mrpe_dr.synth.engine import _Engine
+from mrpe_dr.synth.layout import _random_rotation, _rot_z, look_at
+from mrpe_dr.synth.objects import _prepare
 
 W, H = 96, 72
 TINY = str(Path(__file__).resolve().parents[2] / "configs" / "synth_tiny.yaml")
@@ -215,13 +218,13 @@ def _tiny_engine(models_dir, hide_env=False, width=W, height=H, spp=2, white=Fal
                                             "render.env_texture_width=16", "distractor_bank=2"])
     objs = G.load_objects(cfg)
     if white:
-        objs = {k: G._prepare(k, o.name, o.mesh, colors=np.full((len(o.mesh.vertices), 3), 0.8,
+        objs = {k: _prepare(k, o.name, o.mesh, colors=np.full((len(o.mesh.vertices), 3), 0.8,
                                                               np.float32)) for k, o in objs.items()}
     if two_tone:  # red where object x > 0, blue elsewhere
-        objs = {k: G._prepare(k, o.name, o.mesh, colors=np.where(
+        objs = {k: _prepare(k, o.name, o.mesh, colors=np.where(
             (np.asarray(o.mesh.vertices)[:, :1] > o.center[0]), [0.8, 0.05, 0.05],
             [0.05, 0.05, 0.8]).astype(np.float32)) for k, o in objs.items()}
-    return G._Engine(cfg, objs, hide_env=hide_env), cfg
+    return _Engine(cfg, objs, hide_env=hide_env), cfg
 
 
 def test_raycast_visibility_equals_feature_renderer_occluders(models_dir):
@@ -246,7 +249,7 @@ def test_depth_of_the_floor_is_analytic_z(models_dir):
     """Mitsuba ray distance is converted to camera z: the floor plane z_w = 0 seen from a tilted
     camera has the analytic depth z = -C_z / (R^T K^-1 (u+.5, v+.5, 1))_z at every pixel."""
     eng, cfg = _tiny_engine(models_dir)
-    R, t = G.look_at(np.array([0.3, -0.5, 0.4]), np.array([0.0, 0.05, 0.0]), 0.3)
+    R, t = look_at(np.array([0.3, -0.5, 0.4]), np.array([0.0, 0.05, 0.0]), 0.3)
     L = G.Layout("pbr", R, t, [], [], np.zeros(3))
     eng.mits.set_geometry(L)
     depth, hit = eng.mits.raycast()
@@ -273,10 +276,10 @@ def test_rgb_is_pixel_aligned_with_masks(models_dir):
     w, h = 160, 120
     eng, cfg = _tiny_engine(models_dir, hide_env=True, width=w, height=h, spp=64, white=True)
     obj = eng.objects[5]  # the ellipsoid
-    Rw = G._rot_z(0.4) @ G._random_rotation(np.random.default_rng(1))
+    Rw = _rot_z(0.4) @ _random_rotation(np.random.default_rng(1))
     p = G.Placed(5, Rw, np.array([0.01, -0.005, 0.0]), Rw @ obj.center, obj.radius)
     p.roughness, p.specular = 1.0, 0.0
-    R, t = G.look_at(np.array([0.0, -0.25, 0.12]), np.array([0.01, -0.005, 0.0]), 0.2)
+    R, t = look_at(np.array([0.0, -0.25, 0.12]), np.array([0.01, -0.005, 0.0]), 0.2)
     L = G.Layout("pbr", R, t, [p], [], np.zeros(3), use_floor=False)
     L.floor_tex = np.full((32, 32, 3), 0.5, np.float32)
     L.env_tex = np.ones((8, 16, 3), np.float32)
@@ -310,10 +313,10 @@ def test_rgb_shows_the_vertex_colours_where_they_are(models_dir):
     checked = 0
     for oid in (1, 5):
         obj = eng.objects[oid]
-        Rw = G._random_rotation(rng)
+        Rw = _random_rotation(rng)
         p = G.Placed(oid, Rw, np.zeros(3), Rw @ obj.center, obj.radius)
         p.roughness, p.specular = 1.0, 0.0
-        R, t = G.look_at(np.array([0.05, -0.28, 0.1]), Rw @ obj.center, 0.0)
+        R, t = look_at(np.array([0.05, -0.28, 0.1]), Rw @ obj.center, 0.0)
         L = G.Layout("pbr", R, t, [p], [], np.zeros(3), use_floor=False)
         L.floor_tex = np.full((32, 32, 3), 0.5, np.float32)
         L.env_tex = np.ones((8, 16, 3), np.float32)

@@ -20,6 +20,7 @@ from mrpe_dr.config import load_config
 from mrpe_dr.data import bop
 from mrpe_dr.geometry.camera import crop_image, crop_intrinsics
 from mrpe_dr.synth import generate as G
+from mrpe_dr.synth.engine import _Engine
 from mrpe_dr.synth.online import CropRenderer, OnlineCropDataset, load_dataset_synth_config
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -51,7 +52,7 @@ def renderer(online_ds):
 
 @pytest.fixture(scope="module")
 def engine(online_ds, renderer):
-    return G._Engine(renderer.cfg, renderer.objects)
+    return _Engine(renderer.cfg, renderer.objects)
 
 
 @pytest.fixture(scope="module")

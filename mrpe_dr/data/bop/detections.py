@@ -4,8 +4,8 @@ from __future__ import annotations
 
 from typing import Iterable, Mapping
 
-from .errors import BopError, _arr_out, _fail, _get, _num, _vec
-from .files import _load_json, _save_json
+from .errors import BopError, _arr_out, _fail, checked_number, checked_vector, required_field
+from .files import _save_json, load_json
 
 
 # ----------------------------------------------------------------------------------------------
@@ -25,23 +25,23 @@ def load_detections(path) -> list[dict]:
     bbox: [x, y, w, h]}``; ``im_id`` / ``obj_id`` accepted as aliases) -> [dict(scene_id, im_id,
     obj_id, score, bbox [4 floats], time (if present))], in file order."""
     out = []
-    for i, e in enumerate(_load_json(path, list)):
+    for i, e in enumerate(load_json(path, list)):
         where = f"detection {i}"
         if not isinstance(e, dict):
             raise BopError(f"{where}: expected a JSON object, got {type(e).__name__}", path)
-        d = {"scene_id": _num(_get(e, "scene_id", path, where), path, where, "scene_id",
+        d = {"scene_id": checked_number(required_field(e, "scene_id", path, where), path, where, "scene_id",
                               integer=True, nonneg=True)}
         f, v = _alias(e, ("image_id", "im_id"), path, where)
-        d["im_id"] = _num(v, path, where, f, integer=True, nonneg=True)
+        d["im_id"] = checked_number(v, path, where, f, integer=True, nonneg=True)
         f, v = _alias(e, ("category_id", "obj_id"), path, where)
-        d["obj_id"] = _num(v, path, where, f, integer=True)
-        d["score"] = _num(_get(e, "score", path, where), path, where, "score")
-        bb = _vec(_get(e, "bbox", path, where), 4, path, where, "bbox", "x, y, width, height")
+        d["obj_id"] = checked_number(v, path, where, f, integer=True)
+        d["score"] = checked_number(required_field(e, "score", path, where), path, where, "score")
+        bb = checked_vector(required_field(e, "bbox", path, where), 4, path, where, "bbox", "x, y, width, height")
         if bb[2] < 0 or bb[3] < 0:
             raise _fail(path, where, "bbox", "non-negative width and height", e["bbox"])
         d["bbox"] = bb.tolist()
         if "time" in e:
-            d["time"] = _num(e["time"], path, where, "time")
+            d["time"] = checked_number(e["time"], path, where, "time")
         out.append(d)
     return out
 
@@ -51,14 +51,14 @@ def save_detections(path, dets: Iterable[Mapping]) -> None:
     out = []
     for i, e in enumerate(dets):
         where = f"detection {i}"
-        d = {"scene_id": _num(_get(e, "scene_id", path, where), path, where, "scene_id",
+        d = {"scene_id": checked_number(required_field(e, "scene_id", path, where), path, where, "scene_id",
                               integer=True),
-             "image_id": _num(_get(e, "im_id", path, where), path, where, "im_id", integer=True),
-             "category_id": _num(_get(e, "obj_id", path, where), path, where, "obj_id",
+             "image_id": checked_number(required_field(e, "im_id", path, where), path, where, "im_id", integer=True),
+             "category_id": checked_number(required_field(e, "obj_id", path, where), path, where, "obj_id",
                                  integer=True),
-             "score": _num(_get(e, "score", path, where), path, where, "score"),
-             "bbox": _arr_out(_get(e, "bbox", path, where), (4,), path, where, "bbox").tolist()}
+             "score": checked_number(required_field(e, "score", path, where), path, where, "score"),
+             "bbox": _arr_out(required_field(e, "bbox", path, where), (4,), path, where, "bbox").tolist()}
         if "time" in e:
-            d["time"] = _num(e["time"], path, where, "time")
+            d["time"] = checked_number(e["time"], path, where, "time")
         out.append(d)
     _save_json(path, out)

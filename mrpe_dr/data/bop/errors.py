@@ -37,7 +37,9 @@ def _fail(path, where: str, field: str, expected: str, got) -> BopError:
     return BopError(f"{loc}field '{field}': expected {expected}, got {text}", path, field)
 
 
-def _get(entry: Mapping, field: str, path, where: str):
+def required_field(entry: Mapping, field: str, path, where: str):
+    """``entry[field]``; a :class:`BopError` naming ``path``, ``where`` and the field when
+    ``entry`` is not a mapping or lacks it."""
     if not isinstance(entry, Mapping):
         raise BopError(f"{where}: expected a JSON object, got {type(entry).__name__}", path)
     if field not in entry:
@@ -45,7 +47,9 @@ def _get(entry: Mapping, field: str, path, where: str):
     return entry[field]
 
 
-def _num(value, path, where, field, integer=False, nonneg=False) -> float | int:
+def checked_number(value, path, where, field, integer=False, nonneg=False) -> float | int:
+    """``value`` as a finite float (``integer``: an int; ``nonneg``: >= 0), else a
+    :class:`BopError` naming ``path``, ``where`` and ``field``."""
     if isinstance(value, (np.ndarray,)) and value.shape == ():
         value = value.item()
     if not _is_number(value) or not math.isfinite(float(value)):
@@ -61,7 +65,7 @@ def _num(value, path, where, field, integer=False, nonneg=False) -> float | int:
     return value
 
 
-def _vec(value, n: int, path, where, field, what: str = "") -> np.ndarray:
+def checked_vector(value, n: int, path, where, field, what: str = "") -> np.ndarray:
     """A flat list of n finite numbers -> float64 (n,)."""
     expected = f"{n} numbers{(' (' + what + ')') if what else ''}"
     if isinstance(value, np.ndarray):

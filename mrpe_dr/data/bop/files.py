@@ -31,7 +31,9 @@ def _read_bytes(path, what: str = "file") -> bytes:
         return f.read()
 
 
-def _load_json(path, top: type):
+def load_json(path, top: type):
+    """The JSON file at ``path``, whose top level must be a ``top`` (dict or list); a
+    :class:`BopError` with the line and column of a syntax error."""
     raw = _read_bytes(path, "JSON file")
     try:
         content = json.loads(raw.decode("utf-8"))

@@ -15,7 +15,9 @@ from .files import MM_PER_M, _atomic_write_bytes, _read_bytes
 # images: masks, depth, rgb
 # ----------------------------------------------------------------------------------------------
 
-def _imread(path, flags):
+def decode_image_file(path, flags):
+    """The image at ``path`` decoded by ``cv2.imdecode`` with ``flags``; a :class:`BopError`
+    for an empty or undecodable file."""
     data = _read_bytes(path, "image file")
     if not data:
         raise BopError("empty image file (0 bytes; expected a PNG/JPEG file)", path)
@@ -41,7 +43,7 @@ def _imwrite(path, im) -> None:
 
 def load_mask(path) -> np.ndarray:
     """Mask PNG -> bool (H, W) (``png > 0``)."""
-    m = _imread(path, cv2.IMREAD_UNCHANGED)
+    m = decode_image_file(path, cv2.IMREAD_UNCHANGED)
     if m.ndim == 3:
         m = m[..., 0] if m.shape[2] in (1, 3, 4) else m
     if m.ndim != 2:
@@ -63,7 +65,7 @@ def load_depth(path, depth_scale: float) -> np.ndarray:
     if not (_is_number(depth_scale) and depth_scale > 0):
         raise BopError(f"field 'depth_scale': expected a positive number, got {depth_scale!r}",
                        path, "depth_scale")
-    d = _imread(path, cv2.IMREAD_UNCHANGED)
+    d = decode_image_file(path, cv2.IMREAD_UNCHANGED)
     if d.ndim != 2 or d.dtype not in (np.uint16, np.uint8):
         raise BopError(f"depth: expected a single-channel 16-bit PNG, got {d.dtype} {d.shape}",
                        path)
@@ -94,7 +96,7 @@ def save_depth(path, depth_m, depth_scale: float) -> None:
 
 def load_image(path) -> np.ndarray:
     """Colour image (png/jpg) -> uint8 (H, W, 3) RGB (grey images are replicated to 3 channels)."""
-    im = _imread(path, cv2.IMREAD_COLOR)
+    im = decode_image_file(path, cv2.IMREAD_COLOR)
     return cv2.cvtColor(im, cv2.COLOR_BGR2RGB)
 
 

@@ -10,9 +10,9 @@ from typing import Mapping
 
 import numpy as np
 
-from .errors import BopError, _arr_out, _fail, _get, _num, _vec
-from .files import (MM_PER_M, _atomic_write_bytes, _int_keys, _json_value, _load_json, _read_bytes,
-                    _save_json)
+from .errors import BopError, _arr_out, _fail, checked_number, checked_vector, required_field
+from .files import (MM_PER_M, _atomic_write_bytes, _int_keys, _json_value, _read_bytes, _save_json,
+                    load_json)
 from .paths import model_path
 
 
@@ -74,57 +74,73 @@ def _parse_ply_header(data: bytes, path):
 def _read_ply_elements(data: bytes, offset: int, fmt: str, elements, path) -> dict:
     """Returns {element name: {property name: array}}; list properties -> (count, k) arrays
     (the list length must be the same for every record)."""
-    out = {}
     if fmt == "ascii":
-        toks = data[offset:].split()
-        pos = 0
-        for el in elements:
-            n, props = el["count"], el["props"]
-            if n == 0:
-                out[el["name"]] = {p[0]: np.zeros((0,) if p[2] is None else (0, 3)) for p in props}
-                continue
-            # record width: scalars count 1, lists 1 + k with k read from the first record
-            width, ks, q = 0, [], pos
-            for name, t, it in props:
-                if it is None:
-                    ks.append(None)
-                    width += 1
-                    q += 1
-                else:
-                    try:
-                        k = int(toks[q])
-                    except (IndexError, ValueError):
-                        raise BopError(f"element '{el['name']}': truncated or malformed ASCII "
-                                       f"data", path, name) from None
-                    ks.append(k)
-                    width += 1 + k
-                    q += 1 + k
-            block = toks[pos:pos + n * width]
-            if len(block) != n * width:
-                raise BopError(f"element '{el['name']}': expected {n} records, data truncated",
-                               path, el["name"])
-            try:
-                table = np.array(block, dtype=np.float64).reshape(n, width)
-            except ValueError:
-                raise BopError(f"element '{el['name']}': non-numeric ASCII data", path,
-                               el["name"]) from None
-            pos += n * width
-            cols, c = {}, 0
-            for (name, t, it), k in zip(props, ks):
-                if it is None:
-                    cols[name] = table[:, c].astype(t)
-                    c += 1
-                else:
-                    if not np.all(table[:, c] == k):
-                        raise BopError(f"element '{el['name']}': list property '{name}' must have "
-                                       f"the same length ({k}) in every record (only triangle "
-                                       f"meshes are supported)", path, name)
-                    cols[name] = table[:, c + 1:c + 1 + k].astype(it)
-                    c += 1 + k
-            out[el["name"]] = cols
-        return out
+        return _read_ply_ascii(data, offset, elements, path)
+    return _read_ply_binary(data, offset, "<" if fmt == "binary_little_endian" else ">",
+                            elements, path)
 
-    endian = "<" if fmt == "binary_little_endian" else ">"
+
+def _read_ply_ascii(data: bytes, offset: int, elements, path) -> dict:
+    """:func:`_read_ply_elements` of an ASCII body."""
+    out = {}
+    toks = data[offset:].split()
+    pos = 0
+    for el in elements:
+        n, props = el["count"], el["props"]
+        if n == 0:
+            out[el["name"]] = {p[0]: np.zeros((0,) if p[2] is None else (0, 3)) for p in props}
+            continue
+        out[el["name"]], pos = _ascii_element(toks, pos, el, path)
+    return out
+
+
+def _ascii_element(toks: list, pos: int, el: dict, path):
+    """The columns of ASCII element ``el`` (n > 0 records) starting at token ``pos``, and the
+    position after it."""
+    n, props = el["count"], el["props"]
+    # record width: scalars count 1, lists 1 + k with k read from the first record
+    width, ks, q = 0, [], pos
+    for name, t, it in props:
+        if it is None:
+            ks.append(None)
+            width += 1
+            q += 1
+        else:
+            try:
+                k = int(toks[q])
+            except (IndexError, ValueError):
+                raise BopError(f"element '{el['name']}': truncated or malformed ASCII "
+                               f"data", path, name) from None
+            ks.append(k)
+            width += 1 + k
+            q += 1 + k
+    block = toks[pos:pos + n * width]
+    if len(block) != n * width:
+        raise BopError(f"element '{el['name']}': expected {n} records, data truncated",
+                       path, el["name"])
+    try:
+        table = np.array(block, dtype=np.float64).reshape(n, width)
+    except ValueError:
+        raise BopError(f"element '{el['name']}': non-numeric ASCII data", path,
+                       el["name"]) from None
+    cols, c = {}, 0
+    for (name, t, it), k in zip(props, ks):
+        if it is None:
+            cols[name] = table[:, c].astype(t)
+            c += 1
+        else:
+            if not np.all(table[:, c] == k):
+                raise BopError(f"element '{el['name']}': list property '{name}' must have "
+                               f"the same length ({k}) in every record (only triangle "
+                               f"meshes are supported)", path, name)
+            cols[name] = table[:, c + 1:c + 1 + k].astype(it)
+            c += 1 + k
+    return cols, pos + n * width
+
+
+def _read_ply_binary(data: bytes, offset: int, endian: str, elements, path) -> dict:
+    """:func:`_read_ply_elements` of a binary body (``endian`` '<' or '>')."""
+    out = {}
     pos = offset
     for el in elements:
         n, props = el["count"], el["props"]
@@ -364,11 +380,11 @@ def compute_model_info(pts_m, symmetries_discrete=None, symmetries_continuous=No
 def _axis_offset(s, path, where: str, default_offset=None):
     """``(axis (3,), offset (3,))`` of one continuous symmetry ``{axis, offset}``: the axis must be
     a non-zero 3-vector; the offset is required unless ``default_offset`` is given."""
-    axis = _vec(_get(s, "axis", path, where), 3, path, where, "axis")
+    axis = checked_vector(required_field(s, "axis", path, where), 3, path, where, "axis")
     if np.linalg.norm(axis) == 0:
         raise _fail(path, where, "axis", "a non-zero vector", axis.tolist())
-    raw = s.get("offset", default_offset) if default_offset is not None else _get(s, "offset", path, where)
-    return axis, _vec(raw, 3, path, where, "offset")
+    raw = s.get("offset", default_offset) if default_offset is not None else required_field(s, "offset", path, where)
+    return axis, checked_vector(raw, 3, path, where, "offset")
 
 
 _INFO_FIELDS = ("diameter", "min_x", "min_y", "min_z", "size_x", "size_y", "size_z")
@@ -379,7 +395,7 @@ def _validate_model_info(info, path, where) -> dict:
         raise BopError(f"{where}: expected a JSON object, got {type(info).__name__}", path)
     out = dict(info)
     for f in _INFO_FIELDS:
-        out[f] = _num(_get(info, f, path, where), path, where, f,
+        out[f] = checked_number(required_field(info, f, path, where), path, where, f,
                       nonneg=f == "diameter" or f.startswith("size"))
     if out["diameter"] <= 0:  # every metric threshold is a fraction of it
         raise _fail(path, where, "diameter", "a positive number (mm)", out["diameter"])
@@ -388,7 +404,7 @@ def _validate_model_info(info, path, where) -> dict:
         if not isinstance(syms, list):
             raise _fail(path, where, "symmetries_discrete", "a list of 16-number lists", syms)
         out["symmetries_discrete"] = [
-            _vec(s, 16, path, f"{where}: symmetries_discrete[{i}]", "symmetries_discrete",
+            checked_vector(s, 16, path, f"{where}: symmetries_discrete[{i}]", "symmetries_discrete",
                  "flattened row-major 4x4").tolist() for i, s in enumerate(syms)]
     if "symmetries_continuous" in info:
         syms = info["symmetries_continuous"]
@@ -407,7 +423,7 @@ def load_models_info(path) -> dict[int, dict]:
     required fields ``diameter, min_x, min_y, min_z, size_x, size_y, size_z`` validated, and
     ``symmetries_discrete`` (lists of 16 numbers) / ``symmetries_continuous`` ({axis, offset})
     when present."""
-    raw = _int_keys(_load_json(path, dict), path, "obj_id")
+    raw = _int_keys(load_json(path, dict), path, "obj_id")
     return {k: _validate_model_info(v, path, f"obj_id {k}") for k, v in sorted(raw.items())}
 
 
@@ -415,6 +431,6 @@ def save_models_info(path, infos: Mapping[int, Mapping]) -> None:
     """Write ``models_info.json`` from {obj_id: info in BOP mm form} (validated first)."""
     out = {}
     for k, v in infos.items():
-        oid = _num(k, path, "", "obj_id", integer=True)
+        oid = checked_number(k, path, "", "obj_id", integer=True)
         out[oid] = _json_value(_validate_model_info(_json_value(dict(v)), path, f"obj_id {oid}"))
     _save_json(path, out)

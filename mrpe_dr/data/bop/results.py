@@ -8,7 +8,7 @@ from typing import Iterable, Mapping
 
 import numpy as np
 
-from .errors import BopError, _arr_out, _get, _num
+from .errors import BopError, _arr_out, checked_number, required_field
 from .files import MM_PER_M, _atomic_write_bytes, _read_bytes
 
 RESULTS_HEADER = "scene_id,im_id,obj_id,score,R,t,time"
@@ -82,12 +82,12 @@ def _format_result_rows(rows: Iterable[Mapping], path) -> list[str]:
     lines = []
     for i, r in enumerate(rows):
         where = f"row {i}"
-        ids = [_num(_get(r, f, path, where), path, where, f, integer=True)
+        ids = [checked_number(required_field(r, f, path, where), path, where, f, integer=True)
                for f in ("scene_id", "im_id", "obj_id")]
-        score = _num(_get(r, "score", path, where), path, where, "score")
-        R = _arr_out(_get(r, "R", path, where), (3, 3), path, where, "R").reshape(-1)
-        t = _arr_out(_get(r, "t", path, where), (3,), path, where, "t") * MM_PER_M
-        tm = _num(r.get("time", -1.0), path, where, "time")
+        score = checked_number(required_field(r, "score", path, where), path, where, "score")
+        R = _arr_out(required_field(r, "R", path, where), (3, 3), path, where, "R").reshape(-1)
+        t = _arr_out(required_field(r, "t", path, where), (3,), path, where, "t") * MM_PER_M
+        tm = checked_number(r.get("time", -1.0), path, where, "time")
         lines.append(",".join([str(ids[0]), str(ids[1]), str(ids[2]), _fmt_num(score),
                                " ".join(_fmt_num(x) for x in R),
                                " ".join(_fmt_num(x) for x in t), _fmt_num(tm)]))
