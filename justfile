@@ -28,6 +28,10 @@ eval *ARGS:
 predict *ARGS:
     {{python}} -m mrpe_dr.predict {{ARGS}}
 
+# write the shipped model (mrpe_dr/weights/procedural9.pt, fp16, <= 40 MB, + sidecar .json) from a trained checkpoint: just ship-model --checkpoint CKPT [--eval-dir DIR ...]
+ship-model *ARGS:
+    {{python}} -m mrpe_dr.weights.ship {{ARGS}}
+
 # run the test suite (fails on no tests collected)
 test *ARGS:
     {{python}} -m pytest -q {{ARGS}} || { rc=$?; [ $rc -eq 5 ] && echo "no tests collected" >&2; exit $rc; }

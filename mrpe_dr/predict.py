@@ -59,16 +59,17 @@ from pathlib import Path
 import numpy as np
 
 from .data import bop
-from .data.bop.errors import _get, _num, _vec
+from .data.bop.errors import checked_number, checked_vector, required_field
 
 __all__ = ["PredictError", "predict", "main", "load_intrinsics", "check_camera_matrix",
            "load_boxes", "check_boxes", "image_ids_from_path", "default_checkpoint",
            "default_models"]
 
 DEFAULT_CHECKPOINT: str | None = None
-"""The shipped model (issue 29 item 1), once there is one: ``--checkpoint`` defaults to it."""
+"""A fixed default for ``--checkpoint`` (overrides the shipped model when set); None: the
+shipped model (issue 29 item 1, :mod:`mrpe_dr.weights`) where this version carries one."""
 DEFAULT_MODELS: str | None = None
-"""The models folder of the shipped model's objects: ``--models`` defaults to it."""
+"""A fixed default for ``--models``; None: the shipped model's objects' models folder."""
 
 
 class PredictError(ValueError):
@@ -76,14 +77,38 @@ class PredictError(ValueError):
     expected."""
 
 
+def _shipped() -> tuple[str, str] | None:
+    """``(checkpoint, models folder)`` of the shipped model (:mod:`mrpe_dr.weights`), written
+    once into the cache (``~/.cache/mrpe_dr``) after its checks, or None when this version
+    carries none. A damaged or refused shipped model is an error (ShippedModelError, a
+    CheckpointError), not a silent fallback."""
+    from . import weights
+
+    if not weights.has_shipped():
+        return None
+    ckpt, models = weights.materialize()
+    return str(ckpt), str(models)
+
+
 def default_checkpoint() -> str | None:
-    """The checkpoint used without ``--checkpoint``: the shipped model, None until there is one."""
-    return DEFAULT_CHECKPOINT
+    """The checkpoint used without ``--checkpoint``: :data:`DEFAULT_CHECKPOINT` where set, else
+    the shipped model (``mrpe_dr/weights/procedural9.pt``, see :mod:`mrpe_dr.weights`) as a
+    checkpoint file in the cache, None when there is none."""
+    if DEFAULT_CHECKPOINT:
+        return DEFAULT_CHECKPOINT
+    shipped = _shipped()
+    return shipped[0] if shipped else None
 
 
 def default_models() -> str | None:
-    """The models folder used without ``--models``: the shipped model's objects, or None."""
-    return DEFAULT_MODELS
+    """The models folder used without ``--models``: :data:`DEFAULT_MODELS` where set, else,
+    with a shipped model, the BOP ``models/`` folder of the embedded procedural objects
+    (generated into the cache by :func:`mrpe_dr.weights.procedural_models_dir`, as the demo's
+    synthesizer writes it); None without a shipped model."""
+    if DEFAULT_MODELS:
+        return DEFAULT_MODELS
+    shipped = _shipped()
+    return shipped[1] if shipped else None
 
 
 # ----------------------------------------------------------------------------------------------
@@ -148,9 +173,9 @@ def load_intrinsics(spec, im_id: int | None = None) -> tuple[np.ndarray, str]:
 
 
 def _load_intrinsics_file(path: str, im_id: int | None) -> tuple[np.ndarray, str]:
-    from .data.bop.files import _load_json
+    from .data.bop.files import load_json
 
-    content = _load_json(path, object)
+    content = load_json(path, object)
     if isinstance(content, list):
         return check_camera_matrix(content, path, "K"), path
     if not isinstance(content, dict):
@@ -197,10 +222,10 @@ def _pick_image(entries: dict, path: str, scene_id, im_id, what: str) -> list:
 def load_boxes(path, scene_id: int | None = None, im_id: int | None = None) -> list[dict]:
     """The boxes of ``--boxes FILE`` -> ``[dict(obj_id, bbox [4 floats], score, where)]`` in file
     order (formats in the module docstring); ``where`` names the file and the entry."""
-    from .data.bop.files import _load_json
+    from .data.bop.files import load_json
 
     path = os.fspath(path)
-    content = _load_json(path, object)
+    content = load_json(path, object)
     if isinstance(content, dict):
         if content and all(isinstance(k, str) and k.isdigit() for k in content):
             return _boxes_from_gt_info(path, scene_id, im_id)
@@ -220,9 +245,9 @@ def load_boxes(path, scene_id: int | None = None, im_id: int | None = None) -> l
     out = []
     for k, e in enumerate(content):
         where = f"box {k}"
-        o = _num(_get(e, "obj_id", path, where), path, where, "obj_id", integer=True)
-        bb = _vec(_get(e, "bbox", path, where), 4, path, where, "bbox", "x, y, width, height")
-        score = _num(e["score"], path, where, "score") if "score" in e else 1.0
+        o = checked_number(required_field(e, "obj_id", path, where), path, where, "obj_id", integer=True)
+        bb = checked_vector(required_field(e, "bbox", path, where), 4, path, where, "bbox", "x, y, width, height")
+        score = checked_number(e["score"], path, where, "score") if "score" in e else 1.0
         out.append({"obj_id": o, "bbox": bb.tolist(), "score": score, "where": f"{path}: {where}"})
     return out
 
