@@ -40,6 +40,7 @@ import numpy as np
 import torch
 
 from ..checkpoint import CheckpointError, check_finite
+from ..runs import file_sha256  # noqa: F401 - re-exported: the sidecar hash is this one
 
 __all__ = ["ShippedModelError", "WEIGHTS_DIR", "DEFAULT_NAME", "shipped_path", "sidecar_path",
            "has_shipped", "load_shipped", "mesh_sha256", "procedural_mesh_hashes",
@@ -70,12 +71,6 @@ def has_shipped(name: str = DEFAULT_NAME) -> bool:
     return shipped_path(name).is_file()
 
 
-def file_sha256(path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
 
 
 # ----------------------------------------------------------------------------------------------
