@@ -639,19 +639,17 @@ class FeatureExtractor(nn.Module):
         self.cfg = cfg
         self.parts = None
         g = cfg.geo_channels
+        self.register_buffer("mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
+        self.register_buffer("std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
         if cfg.per_object == "extractor":  # one whole one-class extractor per object
             one = replace(cfg, per_object="none", n_objects=1)
             self.parts = nn.ModuleList(FeatureExtractor(one) for _ in range(cfg.n_objects))
             self.encoder = self.embedding = self.out = self.skip32 = self.skip64 = None
-            self.register_buffer("mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
-            self.register_buffer("std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
             return
         _, _, dec = cfg.resolved()
         self.encoder = build_encoder(cfg)
         if cfg.pretrained_path:
             load_pretrained_encoder(self.encoder, cfg.pretrained_path)
-        self.register_buffer("mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
-        self.register_buffer("std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
 
         # which encoder features (by index in the encoder's output list) feed the decoder
         s = cfg.input_size
