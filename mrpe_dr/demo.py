@@ -1,7 +1,7 @@
 """`just demo`: the whole product on the embedded procedural objects, on a laptop CPU.
 
     python -m mrpe_dr.demo [--data data/demo] [--out runs/demo]
-                           [--train-minutes M | --train-steps N] [--from-scratch]
+                           [--train-minutes M | --train-steps N] [--from-scratch] [key=value ...]
 
 1. ``synth``: a BOP dataset of the procedural objects (``configs/demo/synth.yaml``: train_pbr +
    an LM-like and an LM-O-like test scene, 640x480, Mitsuba path tracer);
@@ -23,7 +23,9 @@ training images for the demo's training budget (``init_from``; ``<out>/finetune`
 the fine-tuned model on the same scenes and print both side by side. ``--from-scratch`` keeps
 the path above (random init, ``<out>/train``); without a shipped model the demo says so and
 takes it. With other ``--synth-config`` / ``--train-config`` than the demo's (the ``bench-*``
-recipes, which measure training) it always trains from random init.
+recipes, which measure training) it always trains from random init. Trailing ``key=value``
+arguments override the training config (``python -m mrpe_dr.train --help`` lists the keys), e.g.
+``just bench-lm --out runs/bench_tail model.extractor.per_object=tail``.
 
 Every stage resumes: rerunning the demo after an interruption (Ctrl-C: exit status 130)
 continues where it stopped (the synthesizer skips finished images, references are reused when up
@@ -60,17 +62,19 @@ def eval_argv(dataset, checkpoint, out, scene: int, *extra: str, vsd: bool = Fal
             f"vsd={'true' if vsd else 'false'}", *extra]
 
 
-def train_argv(config, data, out, steps: int = 0, minutes: float = 0.0) -> list[str]:
+def train_argv(config, data, out, steps: int = 0, minutes: float = 0.0,
+               overrides: tuple[str, ...] = ()) -> list[str]:
     """Arguments of ``python -m mrpe_dr.train`` for the demo: the config's time budget, or
     ``minutes`` of budget (``steps`` stays the config's upper bound), or exactly ``steps`` steps
-    on the step schedule (the time budget off)."""
+    on the step schedule (the time budget off); then the user's ``key=value`` ``overrides``
+    (last, so they win)."""
     argv = ["--config", str(config), f"out={Path(out) / 'train'}", f"data.dataset={data}",
             f"data.refs={Path(out) / 'refs'}"]
     if steps:
         argv += [f"optim.steps={int(steps)}", "optim.time_budget_min=0"]
     elif minutes:
         argv += [f"optim.time_budget_min={float(minutes)}"]
-    return argv
+    return argv + list(overrides)
 
 
 def _stage(name: str, fn, argv: list[str]) -> float:
@@ -102,12 +106,13 @@ def _row(name: str, m: dict) -> str:
             f"{1000 * m.get('time_per_object_s', float('nan')):.0f} |")
 
 
-def finetune_argv(config, data, out, init_from, steps: int = 0, minutes: float = 0.0) -> list[str]:
+def finetune_argv(config, data, out, init_from, steps: int = 0, minutes: float = 0.0,
+                  overrides: tuple[str, ...] = ()) -> list[str]:
     """Arguments of ``python -m mrpe_dr.train`` for the demo's fine-tuning of the shipped model:
     as :func:`train_argv` (the same budget and references), into ``<out>/finetune``, starting from
     the weights of ``init_from``."""
     argv = [f"out={Path(out) / 'finetune'}" if a.startswith("out=") else a
-            for a in train_argv(config, data, out, steps, minutes)]
+            for a in train_argv(config, data, out, steps, minutes, overrides)]
     return argv + [f"init_from={init_from}"]
 
 
@@ -175,7 +180,8 @@ def _from_shipped(a, data: Path, out: Path, shipped: Path, times: dict, ev, trai
             eval_argv(data, shipped, out / f"eval_shipped_{key}", scene, vsd=a.vsd))
     cfg = _finetune_config(a.train_config, shipped, out)
     times["finetune"] = _stage("fine-tune (from the shipped model)", train.main,
-                               finetune_argv(cfg, data, out, shipped, a.train_steps, a.train_minutes))
+                               finetune_argv(cfg, data, out, shipped, a.train_steps, a.train_minutes,
+                                             tuple(a.overrides)))
     tuned = out / "finetune" / "last.pt"
     for label, scene, key in scenes:
         times[f"eval_finetuned_{key}"] = _stage(
@@ -214,9 +220,15 @@ def main(argv=None) -> int:
     ap.add_argument("--vsd", action="store_true", help="also compute AR_VSD (slower)")
     ap.add_argument("--from-scratch", action="store_true",
                     help="train from random init even when a shipped model exists")
+    ap.add_argument("overrides", nargs="*", metavar="key=value",
+                    help="overrides of the training config, e.g. model.extractor.per_object=tail "
+                         "(keys: python -m mrpe_dr.train --help)")
     a = ap.parse_args(argv)
     if a.train_steps < 0 or a.train_minutes < 0:
         ap.error("--train-steps and --train-minutes must be positive")
+    bad = [o for o in a.overrides if "=" not in o or o.startswith("=")]
+    if bad:
+        ap.error(f"expected key=value training overrides, got {bad}")
 
     from . import eval as ev
     from . import train
@@ -246,7 +258,7 @@ def main(argv=None) -> int:
 
 def _from_scratch(a, data: Path, out: Path, times: dict, ev, train) -> tuple:
     """Train from random init, evaluate MRPE and the PnP baseline; print the table."""
-    tr = train_argv(a.train_config, data, out, a.train_steps, a.train_minutes)
+    tr = train_argv(a.train_config, data, out, a.train_steps, a.train_minutes, tuple(a.overrides))
     times["train"] = _stage("train", train.main, tr)
     ckpt = out / "train" / "last.pt"
     runs = [("MRPE, LM-like", "eval_lm", 1, []),

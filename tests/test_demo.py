@@ -67,3 +67,21 @@ def test_demo_main_passes_the_budget_and_stops_at_ctrl_c_in_training(monkeypatch
     assert "stage 'train' was interrupted" in capsys.readouterr().err
     with pytest.raises(SystemExit):  # one of the two, not both
         demo.main(["--train-steps", "7", "--train-minutes", "3"])
+
+
+def test_demo_passes_key_value_overrides_to_training_last_and_refuses_a_bare_word(monkeypatch, tmp_path, capsys):
+    cfg = _train_cfg(0, 0.0, ("model.extractor.per_object=tail", "optim.lr=5e-4"))
+    assert cfg.model.extractor.per_object == "tail" and cfg.optim.lr == 5e-4
+    cfg = _train_cfg(0, 0.0, ("optim.time_budget_min=7",))  # after the budget: the override wins
+    assert cfg.optim.time_budget_min == 7
+    seen = {}
+    monkeypatch.setattr("mrpe_dr.synth.__main__.main", lambda argv: 0)
+    monkeypatch.setattr("mrpe_dr.refs.__main__.main", lambda argv: 0)
+    monkeypatch.setattr("mrpe_dr.train.main", lambda argv: seen.setdefault("train", argv) and 130)
+    with pytest.raises(SystemExit):
+        demo.main(["--data", str(tmp_path / "d"), "--out", str(tmp_path / "o"), "--from-scratch",
+                   "model.extractor.per_object=tail"])
+    assert seen["train"][-1] == "model.extractor.per_object=tail"
+    with pytest.raises(SystemExit) as e:
+        demo.main(["--from-scratch", "tail"])
+    assert e.value.code == 2 and "expected key=value" in capsys.readouterr().err
