@@ -6,8 +6,10 @@ value outside its allowed set raises :class:`ConfigError` naming the key and whe
 (the yaml file or the command line). ``save_resolved`` writes the resolved config next to the
 outputs of a command so a run can be repeated exactly.
 
-Config classes are plain ``@dataclass`` es; a field's allowed values can be restricted with
-``field(metadata={"choices": (...)})`` or ``metadata={"min": 0}``. Every float (and every float in
+Config classes are plain ``@dataclass`` es; a field's allowed values are restricted by its type,
+``typing.Literal["a", "b"]`` (strings; :func:`check_choices` checks them on a config built in
+code), by ``field(metadata={"choices": (...)})`` where ``Literal`` cannot say it (numbers:
+PEP 586 has no float literals) or by ``metadata={"min": 0}``. Every float (and every float in
 a list or tuple) must be finite: ``nan`` and ``inf`` are refused unless the field says
 ``metadata={"allow_nonfinite": True}`` (none does today). Nested dataclasses are nested
 mappings in yaml. Each field carries a one-line docstring (the string literal under it) that
@@ -29,7 +31,7 @@ from typing import Any, TypeVar
 import yaml
 
 __all__ = ["ConfigError", "load_config", "apply_overrides", "to_dict", "save_resolved", "describe",
-           "from_dict"]
+           "from_dict", "check_choices"]
 
 T = TypeVar("T")
 
@@ -57,6 +59,8 @@ def _field_docs(cls: type) -> dict[str, str]:
 
 
 def _type_name(tp: Any) -> str:
+    if typing.get_origin(tp) is typing.Literal:
+        return "{" + ", ".join(repr(a) for a in typing.get_args(tp)) + "}"
     return getattr(tp, "__name__", None) or str(tp).replace("typing.", "")
 
 
@@ -175,6 +179,30 @@ def _check_meta(f: dataclasses.Field, value: Any, key: str, src: str) -> None:
         raise ConfigError(f"{src}: key '{key}': must be >= {md['min']}, got {value!r}")
     if "max" in md and value > md["max"]:
         raise ConfigError(f"{src}: key '{key}': must be <= {md['max']}, got {value!r}")
+
+
+def _choices(tp: Any) -> tuple | None:
+    """The allowed values of a ``Literal[...]`` (or ``Literal[...] | None``) type; None otherwise."""
+    if typing.get_origin(tp) is typing.Literal:
+        return typing.get_args(tp)
+    if typing.get_origin(tp) in (typing.Union, types.UnionType):
+        lits = [_choices(a) for a in typing.get_args(tp) if a is not type(None)]
+        if len(lits) == 1 and lits[0] is not None:
+            return lits[0] + ((None,) if type(None) in typing.get_args(tp) else ())
+    return None
+
+
+def check_choices(cfg: Any) -> None:
+    """Raise ValueError naming the key for a field of the dataclass instance ``cfg`` (not its
+    nested sections) whose value is not one of its ``Literal`` type's values or its
+    ``metadata["choices"]``. The config loader checks the same while it builds a config; this is
+    for the ``validate()`` of a config built in code (``ExtractorConfig(per_object="tial")``)."""
+    hints = typing.get_type_hints(type(cfg))
+    for f in dataclasses.fields(cfg):
+        allowed = _choices(hints.get(f.name)) or (f.metadata or {}).get("choices")
+        value = getattr(cfg, f.name)
+        if allowed is not None and value not in allowed:
+            raise ValueError(f"key '{f.name}': expected one of {list(allowed)}, got {value!r}")
 
 
 def from_dict(cls: type[T], data: dict, src: str = "<dict>", prefix: str = "") -> T:

@@ -39,7 +39,7 @@ import time
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Optional
+from typing import Literal, Optional
 
 import torch
 import torch.distributed as dist
@@ -57,6 +57,7 @@ from .geometry import canonical_symmetric_pose
 from .model import MRPE, MRPEConfig
 from .model.extractor import FEATURE_SIZE
 from .refs.bank import reference_bank
+from .render import Variant
 from .model.losses import LossConfig, MRPELoss
 
 __all__ = ["DataConfig", "AugConfig", "OptimConfig", "TrainConfig", "Trainer", "main",
@@ -77,7 +78,7 @@ class DataConfig:
     """Objects to train on; None: all objects of models_info.json."""
     min_visib_fract: float = 0.2
     """Skip training instances less visible than this."""
-    bbox_key: str = field(default="bbox_visib", metadata={"choices": ("bbox_visib", "bbox_obj")})
+    bbox_key: Literal["bbox_visib", "bbox_obj"] = "bbox_visib"
     """Box the zoom-in is built from (bbox_visib: what a detector sees)."""
     num_workers: int = field(default=1, metadata={"min": 0})
     """DataLoader worker processes (0: load in the main process; workers are spawned)."""
@@ -162,9 +163,9 @@ class TrainConfig:
     """Optimiser and schedule."""
     seed: int = 0
     """Seed of the initialisation, data order and augmentations."""
-    device: str = field(default="cpu", metadata={"choices": ("cpu", "cuda")})
+    device: Literal["cpu", "cuda"] = "cpu"
     """Torch device; cuda also selects Mitsuba's cuda_ad_rgb variant unless `variant` is set."""
-    variant: str = field(default="", metadata={"choices": ("", "llvm_ad_rgb", "cuda_ad_rgb")})
+    variant: Literal["", Variant] = ""
     """Mitsuba variant; empty: llvm_ad_rgb on cpu, cuda_ad_rgb on cuda."""
     threads: int = field(default=0, metadata={"min": 0})
     """torch.set_num_threads (0: torch's default)."""

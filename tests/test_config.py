@@ -6,7 +6,10 @@ from typing import Literal, Optional
 import pytest
 import yaml
 
-from mrpe_dr.config import ConfigError, describe, load_config, save_resolved, to_dict
+from mrpe_dr.config import ConfigError, check_choices, describe, load_config, save_resolved, to_dict
+from mrpe_dr.model import MRPEConfig
+from mrpe_dr.model.extractor import ExtractorConfig
+from mrpe_dr.model.heads import PoseHeadConfig
 
 
 @dataclass
@@ -90,3 +93,36 @@ def test_resolved_round_trip(tmp_path):
     again = load_config(Demo, path)
     assert to_dict(again) == to_dict(cfg)
     assert "learning rate" in describe(Demo)
+
+
+@dataclass
+class Choices:
+    mode: Literal["a", "b"] = "a"
+    """a Literal"""
+    maybe: Optional[Literal["x"]] = None
+    """an optional Literal"""
+    scale: float = field(default=0.1, metadata={"choices": (0.1, 1.0)})
+    """numbers: metadata choices"""
+
+
+def test_check_choices_refuses_a_value_outside_the_literal_or_the_metadata_choices():
+    check_choices(Choices())
+    check_choices(Choices(mode="b", maybe="x", scale=1.0))
+    for bad, key in ((Choices(mode="c"), "mode"), (Choices(maybe="y"), "maybe"),
+                     (Choices(scale=0.5), "scale")):
+        with pytest.raises(ValueError, match=f"key '{key}': expected one of"):
+            check_choices(bad)
+
+
+def test_describe_lists_a_literals_values():
+    assert "mode: {'a', 'b'} = 'a'" in describe(Choices)
+
+
+@pytest.mark.parametrize("build", [
+    lambda: MRPEConfig(precision="fp16"),
+    lambda: PoseHeadConfig(fc_activation="gelu"),
+    lambda: ExtractorConfig(per_object="tial"),
+])
+def test_model_configs_built_in_code_refuse_an_unknown_choice(build):
+    with pytest.raises(ValueError, match="expected one of"):
+        build().validate()

@@ -7,6 +7,7 @@ from dataclasses import dataclass, field
 from typing import Literal
 
 from ..geometry.encoding import GATE_AMPLITUDE
+from ..render import Variant
 
 MM = 1000.0
 METRIC_KEYS = ("add_s_0.02d", "add_s_0.05d", "add_s_0.1d", "add_s_auc", "ar_vsd", "ar_mssd",
@@ -72,7 +73,7 @@ class EvalConfig:
     """Model mode: skip the images already in out/progress.jsonl (false: start over)."""
     device: str = "cpu"
     """Torch device of the network (cpu, cuda, cuda:N)."""
-    variant: str = field(default="llvm_ad_rgb", metadata={"choices": ("llvm_ad_rgb", "cuda_ad_rgb")})
+    variant: Variant = "llvm_ad_rgb"
     """Mitsuba variant of the renderer (llvm_ad_rgb on CPU, cuda_ad_rgb)."""
     warmup: bool = True
     """Model mode: one untimed estimate before the first image (JIT compilation, allocations)."""

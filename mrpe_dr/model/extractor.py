@@ -79,12 +79,14 @@ from __future__ import annotations
 
 from dataclasses import dataclass, replace
 from pathlib import Path
+import typing
 from typing import Callable, Literal
 
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
+from ..config import check_choices
 from .precision import compute_scope
 
 __all__ = [
@@ -103,11 +105,15 @@ gamma_N(X,Y,Z,d), with d the unit camera ray direction in the object frame, and 
 unlit surface colour (render-and-compare)."""
 
 
-CLASS_CODES = ("linear", "relu")
-"""``ExtractorConfig.class_code`` choices."""
+ClassCode = Literal["linear", "relu"]
+"""Type of ``ExtractorConfig.class_code``."""
+CLASS_CODES = typing.get_args(ClassCode)
+"""Its choices."""
 
-PER_OBJECT_MODES = ("none", "tail", "decoder", "extractor")
-"""``ExtractorConfig.per_object`` choices, from all shared to all per object."""
+PerObjectMode = Literal["none", "tail", "decoder", "extractor"]
+"""Type of ``ExtractorConfig.per_object``, from all shared to all per object."""
+PER_OBJECT_MODES = typing.get_args(PerObjectMode)
+"""Its choices."""
 
 _FIRST_OWN_LAYER = {"none": 6, "tail": 4, "decoder": 0}
 """First decoder conv (0..5; 6: none) that each object has its own copy of, per mode."""
@@ -161,12 +167,12 @@ class ExtractorConfig:
     class_head: bool = False
     """One final 1x1 output layer per object class (GDR-Net/CDPN style) instead of one shared by
     all; False: the shared layer (the paper). Same FLOPs; n_objects x the layer's parameters."""
-    class_code: Literal["linear", "relu"] = "linear"
+    class_code: ClassCode = "linear"
     """How the class code feeds the AdaIN MLP: 'linear' (the embedding straight into the first
     FC, LeakyReLU(0.1) in the MLP: no code dimension can die), 'relu' (ReLU on the embedding and
     in the MLP, the code before 2026-12-18: a dimension that goes negative for a class never gets
     a gradient again; checkpoints written before the key existed load as 'relu')."""
-    per_object: Literal["none", "tail", "decoder", "extractor"] = "none"
+    per_object: PerObjectMode = "none"
     """Capacity of each object's own: 'none' (one network for all, the paper), 'tail' (every
     object its own copy of the two 64x64 decoder convs, their skip and the output layer, SurfEmb-
     style), 'decoder' (its own decoder on a shared encoder), 'extractor' (its own extractor). A
@@ -178,6 +184,7 @@ class ExtractorConfig:
     def validate(self) -> None:
         """Raise ValueError naming the key for an invalid combination (called by the config loader
         and by ``FeatureExtractor``)."""
+        check_choices(self)
         if self.backbone not in BACKBONE_PRESETS:
             raise ValueError(f"key 'backbone': expected one of {list(BACKBONE_PRESETS)}, "
                              f"got {self.backbone!r}")
@@ -198,11 +205,6 @@ class ExtractorConfig:
             raise ValueError(f"key 'input_size': must be 16 * 2^k >= 64 (64, 128, 256, 512), got {s}")
         if self.n_freqs < 1 or self.n_objects < 1 or self.embed_dim < 1:
             raise ValueError("keys 'n_freqs', 'n_objects', 'embed_dim' must be >= 1")
-        if self.class_code not in CLASS_CODES:
-            raise ValueError(f"key 'class_code': expected one of {list(CLASS_CODES)}, got {self.class_code!r}")
-        if self.per_object not in PER_OBJECT_MODES:
-            raise ValueError(f"key 'per_object': expected one of {list(PER_OBJECT_MODES)}, "
-                             f"got {self.per_object!r}")
         if self.per_object != "none" and self.class_head:
             raise ValueError("keys 'per_object'/'class_head': a per-object part has its own output "
                              "layer already; set class_head=false")

@@ -32,18 +32,23 @@ with zero-initialised residual branches.)
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+import typing
+from dataclasses import dataclass
+from typing import Literal
 
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
+from ..config import check_choices
 from ..geometry import IDENTITY_6D
 from .extractor import FEATURE_SIZE
 from .precision import compute_scope
 
-FC_ACTIVATIONS = ("leaky_relu", "relu")
-"""Choices of :attr:`PoseHeadConfig.fc_activation`."""
+FcActivation = Literal["leaky_relu", "relu"]
+"""Type of :attr:`PoseHeadConfig.fc_activation`."""
+FC_ACTIVATIONS = typing.get_args(FcActivation)
+"""Its choices."""
 LEAKY_SLOPE = 0.1
 """Negative slope of the 'leaky_relu' FC activation."""
 
@@ -61,7 +66,7 @@ class PoseHeadConfig:
     """Widths of the two shared FC layers."""
     groups: int = 8
     """GroupNorm groups after each conv (must divide every conv width)."""
-    fc_activation: str = field(default="leaky_relu", metadata={"choices": FC_ACTIVATIONS})
+    fc_activation: FcActivation = "leaky_relu"
     """Activation after each of the two FC layers: 'leaky_relu' (slope 0.1; units cannot die)
     or 'relu' (what every checkpoint before this option used)."""
 
@@ -74,9 +79,7 @@ class PoseHeadConfig:
             raise ValueError("key 'conv_widths': need 3 positive values")
         if len(self.fc_dims) != 2 or min(self.fc_dims) < 1:
             raise ValueError("key 'fc_dims': need 2 positive values")
-        if self.fc_activation not in FC_ACTIVATIONS:
-            raise ValueError(f"key 'fc_activation': expected one of {list(FC_ACTIVATIONS)}, "
-                             f"got {self.fc_activation!r}")
+        check_choices(self)
         if self.groups < 1 or any(c % self.groups for c in self.conv_widths):
             raise ValueError(f"key 'groups': {self.groups} must divide every conv width {self.conv_widths}")
 

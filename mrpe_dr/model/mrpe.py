@@ -48,7 +48,8 @@ from ..geometry import (decode_positional_encoding, decode_positional_encoding_i
                         object_ray_directions, plain_update, positional_encoding,
                         positional_encoding_image, untangled_update)
 from .extractor import FEATURE_SIZE, FEATURE_TYPES, ExtractorConfig, FeatureExtractor
-from .precision import PRECISIONS, resolve_precision
+from ..config import check_choices
+from .precision import Precision, resolve_precision
 from .heads import (PoseHead, PoseHeadConfig, multi_reference_channels, query_feature,
                     reference_feature, render_feature, single_reference_channels)
 
@@ -269,7 +270,7 @@ class MRPEConfig:
     n_iters_test: int = 4
     """Single-reference refinement iterations in eval mode (paper: 2 saturate; default 4, the
     paper's test-time setting)."""
-    precision: str = field(default="fp32", metadata={"choices": PRECISIONS})
+    precision: Precision = "fp32"
     """Compute precision of the extractor and heads: 'fp32', 'bf16' (autocast mixed precision)
     or 'auto' (bf16 where the CPU/GPU runs it in hardware); see mrpe_dr.model.precision."""
     channels_last: bool = False
@@ -281,8 +282,7 @@ class MRPEConfig:
     def validate(self) -> None:
         self.extractor.validate()
         self.head.validate()
-        if self.precision not in PRECISIONS:
-            raise ValueError(f"key 'precision': expected one of {list(PRECISIONS)}, got {self.precision!r}")
+        check_choices(self)
         if self.n_iters_train < 0 or self.n_iters_test < 0:
             raise ValueError("keys 'n_iters_train', 'n_iters_test' must be >= 0")
 

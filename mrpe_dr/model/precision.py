@@ -20,13 +20,17 @@ kernels prefer (with bf16 it is worth another ~1.3x; alone ~1.1x).
 from __future__ import annotations
 
 import contextlib
+import typing
 from functools import lru_cache
+from typing import Literal
 
 import torch
 
-__all__ = ["PRECISIONS", "cpu_has_fast_bf16", "resolve_precision", "compute_scope"]
+__all__ = ["Precision", "PRECISIONS", "cpu_has_fast_bf16", "resolve_precision", "compute_scope"]
 
-PRECISIONS = ("fp32", "bf16", "auto")
+Precision = Literal["fp32", "bf16", "auto"]
+"""A precision setting: 'fp32', 'bf16' (autocast) or 'auto' (bf16 where the hardware runs it)."""
+PRECISIONS = typing.get_args(Precision)
 
 
 @lru_cache(maxsize=None)

@@ -18,14 +18,19 @@ Modules: :mod:`.scene` (``mi.Mesh`` from trimesh, scenes), :mod:`.integrator` (`
 
 from __future__ import annotations
 
+import typing
+from typing import Literal
+
 import mrpe_dr  # noqa: F401  (selects a usable libLLVM before Dr.Jit is imported)
 
-__all__ = ["DEFAULT_VARIANT", "SUPPORTED_VARIANTS", "VariantError", "set_variant", "ensure_variant", "variant",
+__all__ = ["Variant", "DEFAULT_VARIANT", "SUPPORTED_VARIANTS", "VariantError", "set_variant", "ensure_variant", "variant",
            "variant_problem",
            "FeatureRenderer", "SurfaceColors"]
 
+Variant = Literal["llvm_ad_rgb", "cuda_ad_rgb"]
+"""A Mitsuba variant we support (the type of the configs' ``variant`` keys)."""
 DEFAULT_VARIANT = "llvm_ad_rgb"
-SUPPORTED_VARIANTS = ("llvm_ad_rgb", "cuda_ad_rgb")
+SUPPORTED_VARIANTS = typing.get_args(Variant)
 
 class VariantError(RuntimeError):
     """A different Mitsuba variant is already active in this process."""

@@ -13,6 +13,7 @@ from typing import Any
 import numpy as np
 
 from mrpe_dr.config import to_dict
+from mrpe_dr.render import Variant
 
 #: scene ids of the test split's modes
 TEST_SCENES = {"lm": 1, "lmo": 2}
@@ -93,7 +94,7 @@ class RenderConfig:
     """[min, max] target value of the 95th percentile of the exposed luminance (auto exposure)"""
     roughness: tuple[float, float] = (0.25, 0.9)
     """[min, max] roughness of objects, distractors and floor"""
-    variant: str = field(default="llvm_ad_rgb", metadata={"choices": ("llvm_ad_rgb", "cuda_ad_rgb")})
+    variant: Variant = "llvm_ad_rgb"
     """Mitsuba variant"""
 
     def validate(self) -> None:
