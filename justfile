@@ -97,8 +97,8 @@ learning-curve *ARGS:
 
 # feature quality of a checkpoint's G_q (coordinate error in mm, mask IoU): just eval-features --checkpoint CKPT --dataset DIR
 eval-features *ARGS:
-    {{python}} -m mrpe_dr.eval_features {{ARGS}}
+    {{python}} -m mrpe_dr.eval.features {{ARGS}}
 
 # does the refinement refine? pose error per stage and the refinement head's answer to known errors: just eval-refine --checkpoint CKPT --dataset DIR
 eval-refine *ARGS:
-    {{python}} -m mrpe_dr.eval_refine {{ARGS}}
+    {{python}} -m mrpe_dr.eval.refine {{ARGS}}

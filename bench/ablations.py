@@ -7,7 +7,7 @@
 extra ``key=value`` overrides go to the trainer, e.g. ``optim.steps=2400``) into
 ``runs/ablations/NAME``, then evaluates it like the demo (ground-truth boxes, VSD off) on the
 LM-like scene 1 and the LM-O-like scene 2 (``NAME_eval_s1``, ``NAME_eval_s2``) and measures its
-feature quality (``python -m mrpe_dr.eval_features``, ``NAME_features``). Every stage resumes.
+feature quality (``python -m mrpe_dr.eval.features``, ``NAME_features``). Every stage resumes.
 The ``refs_m1`` / ``refs_m8`` ablations first render their references (``runs/demo/refs_M1``,
 ``_M8``) when missing. The baseline is the demo run itself (``runs/demo``: ``just demo``; its
 feature report is made on demand by ``table``).
@@ -57,7 +57,7 @@ def run(name: str, overrides: list[str]) -> None:
     _py("-m", "mrpe_dr.train", "--config", str(cfg.relative_to(ROOT)), f"out={out}", *overrides)
     for s in (1, 2):
         _py("-m", "mrpe_dr.eval", *eval_argv(DATA, out / "last.pt", f"{out}_eval_s{s}", s))
-    _py("-m", "mrpe_dr.eval_features", "--checkpoint", str(out / "last.pt"), "--dataset", DATA,
+    _py("-m", "mrpe_dr.eval.features", "--checkpoint", str(out / "last.pt"), "--dataset", DATA,
         "--out", f"{out}_features")
 
 
@@ -115,7 +115,7 @@ def table(names: list[str]) -> str:
             continue
         ck = ROOT / train / "last.pt"
         if not (ROOT / feat / "features.json").exists() and ck.exists():
-            _py("-m", "mrpe_dr.eval_features", "--checkpoint", str(train / "last.pt"), "--dataset", DATA,
+            _py("-m", "mrpe_dr.eval.features", "--checkpoint", str(train / "last.pt"), "--dataset", DATA,
                 "--out", str(feat))
         f = json.loads((ROOT / feat / "features.json").read_text())["all"] if (ROOT / feat / "features.json").exists() else {}
         steps = "?"

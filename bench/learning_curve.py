@@ -8,7 +8,7 @@ The training loss (``loss.png``) says whether the network fits its training crop
 whether the poses get better. Each checkpoint (a ``snapshots/step_NNNNNN.pt`` of
 ``snapshot_every``, a ``last.pt``, or a folder of them) is evaluated like the demo — MRPE with
 ground-truth boxes, VSD off — on each test scene (``OUT/step_NNNNNN/eval_sS``), and the quality
-of its geometric feature G_q is measured by ``mrpe_dr.eval_features`` on the same scenes
+of its geometric feature G_q is measured by ``mrpe_dr.eval.features`` on the same scenes
 (``OUT/step_NNNNNN/features``; ``--feature-items 0`` skips it). Finished evaluations are
 reused, so a rerun with more checkpoints only evaluates the new ones.
 
@@ -213,7 +213,7 @@ def main(argv: list[str] | None = None) -> int:
     a = ap.parse_intermixed_args(argv)
 
     from mrpe_dr import eval as ev
-    from mrpe_dr import eval_features
+    from mrpe_dr.eval import features as eval_features
     from mrpe_dr.checkpoint import CheckpointError, load_checkpoint
     from mrpe_dr.demo import eval_argv
     from mrpe_dr.fsio import atomic_write_text

@@ -10,7 +10,7 @@ Trains the real :class:`mrpe_dr.train.Trainer` for ``--minutes`` of step wall ti
 every lever gets a complete schedule in the same budget) on a fixed dataset (default: the demo's),
 then measures the checkpoint on fixed test data:
 
-* the geometric feature G_q on the test crops of both scenes (``mrpe_dr.eval_features``, the
+* the geometric feature G_q on the test crops of both scenes (``mrpe_dr.eval.features``, the
   same ``--feature-items`` instances every run): median coordinate error in % of the diameter
   (symmetry-aware), share of visible pixels within 0.1 d, modal-mask IoU; each for all objects
   and for the asymmetric ones;
@@ -157,7 +157,7 @@ def main(argv=None) -> int:
     from mrpe_dr.config import ConfigError, load_config
     from mrpe_dr.data import bop
     from mrpe_dr.demo import eval_argv
-    from mrpe_dr.eval_features import evaluate_features
+    from mrpe_dr.eval.features import evaluate_features
     from mrpe_dr.train import TrainConfig, Trainer
 
     out = Path(a.out or f"runs/learning_speed/{a.name}")

@@ -28,7 +28,7 @@ __all__ = ["normalization_params", "normalize_coords", "positional_encoding",
 
 GATE_AMPLITUDE = 0.8
 """The ``min_amplitude`` to decode a *network's* PE prediction with (the PnP baseline's and
-``eval_features``' gated default): within 0.2 % d of the best number of decoded frequencies on
+``eval.features``' gated default): within 0.2 % d of the best number of decoded frequencies on
 the bench-lm and bench-one checkpoints (docs/results.md, 2026-12-18). Exact encodings decode
 alike with any value <= 1."""
 

@@ -1,4 +1,4 @@
-"""Feature-quality report (``mrpe_dr.eval_features``): the symmetric coordinate error and the IoU on
+"""Feature-quality report (``mrpe_dr.eval.features``): the symmetric coordinate error and the IoU on
 hand-worked cases, and end to end on the tiny dataset, with an extractor that reads the true
 coordinates off the image (the tiny dataset colours object pixels by them) and with the untrained
 checkpoint."""
@@ -16,7 +16,7 @@ import torch
 import torch.nn.functional as F
 
 from mrpe_dr import checkpoint as ckpt_mod
-from mrpe_dr import eval_features as ef
+from mrpe_dr.eval import features as ef
 from mrpe_dr.geometry.encoding import positional_encoding_image
 
 

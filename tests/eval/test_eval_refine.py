@@ -1,4 +1,4 @@
-"""mrpe_dr.eval_refine: known perturbations have exactly their size, a head that changes nothing
+"""mrpe_dr.eval.refine: known perturbations have exactly their size, a head that changes nothing
 reads 1.0, a head that undoes a known error reads 0, and the command writes its report."""
 
 import json
@@ -7,7 +7,7 @@ import math
 import pytest
 import torch
 
-from mrpe_dr import eval_refine as er
+from mrpe_dr.eval import refine as er
 from mrpe_dr.geometry import IDENTITY_6D
 
 

@@ -70,7 +70,7 @@ def test_rgb_training_targets_estimator_and_feature_report(coloured_ds, train_re
     with pytest.raises(ValueError, match="coordinate feature"):
         PoseEstimator.from_checkpoint(ck, coloured_ds, method="pnp")
 
-    from mrpe_dr import eval_features as ef
+    from mrpe_dr.eval import features as ef
 
     rep, _ = ef.evaluate_features(ck, coloured_ds, progress=False)
     assert math.isnan(rep["all"]["coord_err_mm"]) and 0 <= rep["all"]["rgb_l1"] <= 2

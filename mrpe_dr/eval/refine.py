@@ -1,0 +1,302 @@
+"""Does the refinement refine? The pose stages and the single-reference head's response to known
+pose errors (a diagnostic beside ``eval`` and ``eval.features``).
+
+    python -m mrpe_dr.eval.refine --checkpoint runs/bench_one/train/last.pt --dataset data/bench_one \
+        [--split test] [--scene-ids 1] [--max-items 48] [--iters 3] [--out DIR]
+
+Every ground-truth instance of the split (``visib_fract >= --min-visib``; by default only the
+objects without symmetries, where a rotation error is defined without a choice) is cropped around
+its ground-truth ``bbox_visib`` exactly like ``eval`` with ground-truth boxes, then:
+
+* **stages**: the whole network (``n_iters = --iters``): the median rotation error (degrees),
+  lateral error (mm: ``|t_xy / t_z - t_gt,xy / t_gt,z| t_gt,z``, the image-plane offset at the
+  true depth) and relative depth error ``|t_z / t_gt,z - 1|`` of the medoid pose and of each
+  refinement iteration;
+* **response**: the refinement iterations alone, started from the ground-truth pose with one
+  known error — depth scaled by ``1 +- --depth`` (the whole translation, so the projection stays),
+  a rotation by ``--rotation-deg`` about a random axis, or a sideways shift of ``--lateral-mm``
+  in the camera's xy plane — and, after each iteration, the median of that error over the
+  instances relative to the start: **1.0 = the head leaves the error as it was, 0 = it removes
+  it**, above 1 = it makes it worse;
+* **units**: how many units of each pose head's two FC layers are positive for at least one
+  input of the run (the multi-reference head over all query-reference pairs, the refinement head
+  over every iteration of both parts): a ReLU unit that is positive for none gets no gradient and
+  never comes back (see :mod:`mrpe_dr.model.heads`).
+
+Writes ``refine.json`` and ``refine.md`` into ``--out`` (default beside the checkpoint,
+``refine_<split>``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from pathlib import Path
+
+import numpy as np
+import torch
+
+__all__ = ["PERTURBATIONS", "pose_errors", "perturb_pose", "evaluate_refinement", "run",
+           "format_report", "main"]
+
+PERTURBATIONS = ("depth_far", "depth_near", "rotation", "lateral")
+"""The known errors of the response part: depth * (1 + d), depth * (1 - d), a rotation, a shift."""
+
+
+def pose_errors(R: torch.Tensor, t: torch.Tensor, R_gt: torch.Tensor, t_gt: torch.Tensor) -> dict:
+    """Per-instance errors of poses against the ground truth: R, R_gt (B,3,3), t, t_gt (B,3) m ->
+    dict of (B,) tensors ``rot_deg`` (geodesic angle), ``lateral_mm`` (image-plane offset at the
+    true depth, see the module docstring) and ``depth_rel`` (``|t_z / t_gt,z - 1|``)."""
+    D = R_gt.transpose(-1, -2) @ R
+    c = (D.diagonal(dim1=-2, dim2=-1).sum(-1) - 1.0) / 2.0  # cos of the angle
+    s = torch.stack((D[..., 2, 1] - D[..., 1, 2], D[..., 0, 2] - D[..., 2, 0],
+                     D[..., 1, 0] - D[..., 0, 1]), -1).norm(dim=-1) / 2.0  # its sine
+    rot = torch.rad2deg(torch.atan2(s, c))  # accurate near 0 and 180 degrees, unlike acos
+    z, z_gt = t[..., 2], t_gt[..., 2]
+    lat = (t[..., :2] / z[..., None] - t_gt[..., :2] / z_gt[..., None]).norm(dim=-1) * z_gt * 1000.0
+    return {"rot_deg": rot, "lateral_mm": lat, "depth_rel": (z / z_gt - 1.0).abs()}
+
+
+def _axis_angle(axis: torch.Tensor, angle: float) -> torch.Tensor:
+    """Rotation matrices (B,3,3) about unit axes (B,3) by ``angle`` radians (Rodrigues)."""
+    K = torch.zeros(axis.shape[0], 3, 3, dtype=axis.dtype)
+    K[:, 0, 1], K[:, 0, 2], K[:, 1, 2] = -axis[:, 2], axis[:, 1], -axis[:, 0]
+    K = K - K.transpose(1, 2)
+    eye = torch.eye(3, dtype=axis.dtype).expand_as(K)
+    return eye + math.sin(angle) * K + (1.0 - math.cos(angle)) * (K @ K)
+
+
+def perturb_pose(R: torch.Tensor, t: torch.Tensor, kind: str, depth: float = 0.03,
+                 rotation_deg: float = 5.0, lateral_mm: float = 5.0,
+                 generator: torch.Generator | None = None):
+    """The ground-truth poses R (B,3,3), t (B,3) m with one known error (``kind`` in
+    :data:`PERTURBATIONS`): ``depth_far`` / ``depth_near`` scale t by ``1 +- depth``;
+    ``rotation`` turns the object by ``rotation_deg`` about a random axis through its origin
+    (camera frame); ``lateral`` moves it ``lateral_mm`` in a random direction of the camera's xy
+    plane. Returns ``(R', t')``; :func:`pose_errors` of them is exactly that error."""
+    if kind not in PERTURBATIONS:
+        raise ValueError(f"unknown perturbation {kind!r} (expected one of {list(PERTURBATIONS)})")
+    B = R.shape[0]
+    if kind in ("depth_far", "depth_near"):
+        s = 1.0 + depth if kind == "depth_far" else 1.0 - depth
+        return R.clone(), t * s
+    if kind == "rotation":
+        ax = torch.randn(B, 3, generator=generator, dtype=R.dtype)
+        ax = ax / ax.norm(dim=-1, keepdim=True)
+        return _axis_angle(ax, math.radians(rotation_deg)) @ R, t.clone()
+    d = torch.randn(B, 2, generator=generator, dtype=t.dtype)
+    d = d / d.norm(dim=-1, keepdim=True) * (lateral_mm / 1000.0)
+    t2 = t.clone()
+    t2[:, :2] += d
+    return R.clone(), t2
+
+
+def _component(kind: str) -> str:
+    return {"depth_far": "depth_rel", "depth_near": "depth_rel", "rotation": "rot_deg",
+            "lateral": "lateral_mm"}[kind]
+
+
+class _ActiveUnits:
+    """Forward hooks on the FC activations of a pose head: which units were ever > 0."""
+
+    def __init__(self, head: torch.nn.Module):
+        self.seen: dict[int, torch.Tensor] = {}
+        self.handles = []
+        for i in (2, 4):  # fc = Flatten, Linear, act, Linear, act
+            self.handles.append(head.fc[i].register_forward_hook(self._hook(i)))
+
+    def _hook(self, i):
+        def f(_m, _inp, out):
+            pos = (out.detach() > 0).flatten(0, -2).any(0)
+            self.seen[i] = pos if i not in self.seen else self.seen[i] | pos
+        return f
+
+    def report(self) -> dict:
+        for h in self.handles:
+            h.remove()
+        return {f"fc{n}": [int(self.seen[i].sum()), int(self.seen[i].numel())]
+                for n, i in ((1, 2), (2, 4)) if i in self.seen}
+
+
+def evaluate_refinement(net, refs, batches, render_fn, iters: int = 3, depth: float = 0.03,
+                        rotation_deg: float = 5.0, lateral_mm: float = 5.0, seed: int = 0) -> dict:
+    """The stages, response and units parts of the report (module docstring) of the MRPE
+    ``net`` with references ``refs`` on ``batches`` (an iterable of collated
+    :class:`~mrpe_dr.data.dataset.QueryCropDataset` items: image, obj_index, obj_id, K, R, t)
+    with the feature renderer ``render_fn(obj_ids, R, t, K, h, w)``."""
+    net.eval()
+    multi, single = _ActiveUnits(net.multi_head), _ActiveUnits(net.single_head)
+    g = torch.Generator().manual_seed(seed)
+    stage_err: dict[str, list[dict]] = {}
+    resp_err: dict[str, list[list[dict]]] = {k: [] for k in PERTURBATIONS}
+    n = 0
+    with torch.no_grad():
+        for b in batches:
+            R_gt, t_gt = b["R"].float(), b["t"].float()
+            out = net(b["image"], b["obj_index"], b["K"], refs, render_fn=render_fn, n_iters=iters)
+            stages = [("medoid", out["R_m"], out["t_m"])]
+            stages += [(f"iter_{k + 1}", R, t) for k, (R, t) in enumerate(out["refined"])]
+            for name, R, t in stages:
+                stage_err.setdefault(name, []).append(pose_errors(R.float(), t.float(), R_gt, t_gt))
+            F_q = out["F_q"]  # the query feature of this forward: the extractor runs once
+            for kind in PERTURBATIONS:
+                R0, t0 = perturb_pose(R_gt, t_gt, kind, depth, rotation_deg, lateral_mm, g)
+                steps = net.refine(F_q, b["obj_id"], R0, t0, b["K"], render_fn, iters)
+                resp_err[kind].append([pose_errors(R0, t0, R_gt, t_gt)] +
+                                      [pose_errors(R.float(), t.float(), R_gt, t_gt) for R, t in steps])
+            n += len(R_gt)
+    if n == 0:
+        raise ValueError("evaluate_refinement: no instance to evaluate")
+
+    def med(rows: list[dict], key: str) -> float:
+        return float(torch.cat([r[key] for r in rows]).median())
+
+    keys = ("rot_deg", "lateral_mm", "depth_rel")
+    stages = {name: {k: round(med(rows, k), 5) for k in keys} for name, rows in stage_err.items()}
+    response = {}
+    for kind in PERTURBATIONS:
+        comp = _component(kind)
+        per_iter = list(zip(*resp_err[kind]))  # [iteration][batch]
+        start = med(list(per_iter[0]), comp)
+        errs = [med(list(rows), comp) for rows in per_iter]
+        response[kind] = {"error": comp, "start": round(start, 5),
+                          "after": [round(e, 5) for e in errs[1:]],
+                          "remaining": [round(e / start, 4) if start > 0 else float("nan") for e in errs[1:]]}
+    return {"n": n, "iters": iters, "stages": stages, "response": response,
+            "perturbation": {"depth": depth, "rotation_deg": rotation_deg, "lateral_mm": lateral_mm},
+            "units": {"multi_head": multi.report(), "single_head": single.report()}}
+
+
+def run(checkpoint, dataset, split: str = "test", scene_ids=None, refs_dir=None,
+        min_visib: float = 0.1, max_items: int = 48, batch: int = 16, all_objects: bool = False,
+        **kw) -> dict:
+    """Build the network, references, crops and renderer of ``checkpoint`` on ``dataset/split``
+    and return :func:`evaluate_refinement`'s report with where it came from."""
+    from ..checkpoint import CheckpointError, build_model, check_objects, load_checkpoint
+    from ..data import bop
+    from ..data.dataset import QueryCropDataset, collate
+    from ..render import FeatureRenderer
+    from ..data.meshes import load_meshes
+    from ..refs.bank import reference_bank
+
+    ck = load_checkpoint(checkpoint)
+    obj_ids = [int(o) for o in ck["obj_ids"]]
+    infos = bop.load_models_info(bop.models_info_path(dataset))
+    check_objects(ck, [o for o in obj_ids if o in infos], f"dataset {dataset}")
+    net = build_model(ck)
+    asym = [o for o in obj_ids if o in infos and not infos[o].get("symmetries_discrete")
+            and not infos[o].get("symmetries_continuous")]
+    keep = set(obj_ids if all_objects else asym)
+    ds = QueryCropDataset(dataset, split, obj_ids, input_size=net.cfg.extractor.input_size,
+                          min_visib_fract=min_visib, train=False)
+    ds.items = [it for it in ds.items if it["obj_id"] in keep
+                and (not scene_ids or it["scene_id"] in set(int(s) for s in scene_ids))]
+    if not ds.items:
+        what = "objects" if all_objects else "asymmetric objects (--all-objects for the others)"
+        raise bop.BopError(f"{bop.split_dir(dataset, split)}: no instance of the checkpoint's {what}"
+                           f"{' in scenes ' + str(list(scene_ids)) if scene_ids else ''} with "
+                           f"visib_fract >= {min_visib}")
+    idx = list(range(len(ds)))
+    if max_items and len(idx) > max_items:
+        idx = sorted(np.random.default_rng(0).choice(len(idx), max_items, replace=False).tolist())
+    refs_path = refs_dir or ck.get("refs_dir")
+    if not refs_path or not Path(refs_path).is_dir():
+        raise CheckpointError(f"references {refs_path!r} of {checkpoint} not found: pass --refs DIR "
+                              "(the render-refs folder the model was trained with)")
+    colors = None
+    if net.cfg.extractor.feature == "rgb":
+        from ..render.colors import SurfaceColors
+
+        colors = SurfaceColors.from_dataset(dataset, obj_ids)
+    refs = reference_bank(refs_path, obj_ids, colors)
+    renderer = FeatureRenderer(load_meshes(dataset, obj_ids))
+
+    def render_fn(o, R, t, K, h, w):
+        out = renderer.render(o.cpu(), R.detach().cpu().float(), t.detach().cpu().float(),
+                              K.detach().cpu().float(), h, w)
+        return colors.add_to(out, o.cpu()) if colors is not None else out
+
+    batches = (collate([ds[i] for i in idx[s:s + batch]]) for s in range(0, len(idx), batch))
+    rep = evaluate_refinement(net, refs, batches, render_fn, **kw)
+    rep.update(checkpoint=str(checkpoint), step=int(ck.get("step", -1)), dataset=str(dataset),
+               split=split, scene_ids=list(scene_ids) if scene_ids else None,
+               objects=sorted(keep), refs=str(refs_path),
+               fc_activation=net.cfg.head.fc_activation)
+    return rep
+
+
+def format_report(rep: dict) -> str:
+    """Markdown tables of the report."""
+    p = rep["perturbation"]
+    lines = [f"refinement: {rep['checkpoint']} (step {rep['step']}, FC activation "
+             f"{rep['fc_activation']}), {rep['dataset']} / {rep['split']}"
+             f"{' scenes ' + str(rep['scene_ids']) if rep['scene_ids'] else ''}, objects "
+             f"{rep['objects']}, {rep['n']} instances", "",
+             "| stage | rotation (deg) | lateral (mm) | depth |z/z_gt - 1| |", "|---|---|---|---|"]
+    for name, e in rep["stages"].items():
+        lines.append(f"| {name} | {e['rot_deg']:.2f} | {e['lateral_mm']:.2f} | {e['depth_rel']:.4f} |")
+    lines += ["", f"response from the ground truth with one known error (median remaining share "
+              f"after each iteration; 1.0 = left as it was, 0 = removed):", "",
+              "| start error | " + " | ".join(f"iter {k + 1}" for k in range(rep["iters"])) + " |",
+              "|---|" + "---|" * rep["iters"]]
+    label = {"depth_far": f"depth +{100 * p['depth']:g} %", "depth_near": f"depth -{100 * p['depth']:g} %",
+             "rotation": f"rotation {p['rotation_deg']:g} deg", "lateral": f"lateral {p['lateral_mm']:g} mm"}
+    for kind, r in rep["response"].items():
+        lines.append(f"| {label[kind]} | " + " | ".join(f"{x:.3f}" for x in r["remaining"]) + " |")
+    u = rep["units"]
+    lines += ["", "FC units positive for some input (of the layer's width): " + "; ".join(
+        f"{h.replace('_', ' ')} " + ", ".join(f"{k} {a}/{b}" for k, (a, b) in v.items())
+        for h, v in u.items())]
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(
+        prog="python -m mrpe_dr.eval.refine", formatter_class=argparse.RawDescriptionHelpFormatter,
+        description="Does a checkpoint's refinement refine? Pose errors per stage, the refinement "
+                    "head's response to known pose errors, and its live FC units.",
+        epilog=__doc__.split("\n\n", 2)[2])
+    p.add_argument("--checkpoint", required=True, help="training checkpoint (last.pt)")
+    p.add_argument("--dataset", required=True, help="BOP dataset folder with ground truth")
+    p.add_argument("--split", default="test", help="split with ground truth (default test)")
+    p.add_argument("--scene-ids", type=int, nargs="*", default=None, help="only these scenes")
+    p.add_argument("--refs", default=None, help="references folder (default: the checkpoint's)")
+    p.add_argument("--min-visib", type=float, default=0.1, help="skip less visible instances")
+    p.add_argument("--max-items", type=int, default=48, help="sample at most this many instances (0: all)")
+    p.add_argument("--all-objects", action="store_true",
+                   help="also the symmetric objects (their rotation errors ignore the symmetry)")
+    p.add_argument("--iters", type=int, default=3, help="refinement iterations (default 3)")
+    p.add_argument("--depth", type=float, default=0.03, help="relative depth error (default 0.03)")
+    p.add_argument("--rotation-deg", type=float, default=5.0, help="rotation error (default 5)")
+    p.add_argument("--lateral-mm", type=float, default=5.0, help="sideways error (default 5 mm)")
+    p.add_argument("--batch", type=int, default=16)
+    p.add_argument("--seed", type=int, default=0, help="seed of the rotation axes and shifts")
+    p.add_argument("--out", default=None, help="output folder (default <checkpoint dir>/refine_<split>)")
+    a = p.parse_args(argv)
+    from ..checkpoint import CheckpointError
+    from ..data.bop import BopError
+    from ..fsio import atomic_write_text
+
+    if a.iters < 1:
+        p.error("--iters must be >= 1")
+    try:
+        rep = run(a.checkpoint, a.dataset, a.split, a.scene_ids, a.refs, a.min_visib, a.max_items,
+                  a.batch, a.all_objects, iters=a.iters, depth=a.depth, rotation_deg=a.rotation_deg,
+                  lateral_mm=a.lateral_mm, seed=a.seed)
+    except (CheckpointError, BopError, FileNotFoundError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    out = Path(a.out) if a.out else Path(a.checkpoint).parent / f"refine_{a.split}"
+    out.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(out / "refine.json", json.dumps(rep, indent=1))
+    text = format_report(rep)
+    atomic_write_text(out / "refine.md", text + "\n")
+    print(text)
+    print(f"\nwrote {out / 'refine.json'}, {out / 'refine.md'}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
