@@ -9,7 +9,7 @@ from mrpe_dr.data import bop
 
 
 def test_references_from_gt_rotations_with_1e_2_noise(ds_copy, tmp_path):
-    from mrpe_dr.refs import load_refs
+    from mrpe_dr.refs.render_refs import load_refs
     from mrpe_dr.refs.render_refs import RefsConfig, build_references
 
     rng = np.random.default_rng(0)
