@@ -17,7 +17,9 @@ Every ``--eval-every`` steps and at the end it scores the **training** set itsel
 (up to 64 instances per object, fixed): per object and per frequency the masked PE L1 of G_q
 (``fit`` is what the test measures: the training L1, not a test error), beside the L1 of
 predicting 0. The run writes ``<out>/<name>/log.jsonl`` (one line per evaluation) and
-``result.json`` (the last evaluation, the arguments, parameter count, steps, seconds, CPU);
+``result.json`` (the last evaluation, the arguments, parameter count, steps, seconds, CPU), and
+at every evaluation ``state.pt``: a run stopped midway resumes from its last evaluation when it
+is started again with the same arguments (``--threads`` may differ);
 ``--table`` prints every run of ``--out`` as a markdown table: mean L1 over objects, per
 frequency, and per object. Nine objects against one at equal ``--per-object`` (``--objs 2``),
 at several set sizes, widths and ``--mode``: the size at which the nine-object fit stops short
@@ -127,6 +129,36 @@ def evaluate(net, data: dict, obj_ids: list[int]) -> dict:
             "l1": round(float(mean.mean()), 4)}
 
 
+STATE_FILE = "state.pt"
+# arguments that define a run: a resume with any of them changed would be another run
+RUN_ARGS = ("dataset", "objs", "per_object", "mode", "width", "aug", "steps", "minutes", "batch",
+            "lr", "eval_every", "seed")
+
+
+def save_state(path: Path, a, net, opt, rng, perm, pos: int, step: int, t_train: float) -> None:
+    """Write what a resume needs (network, AdamW, the sampler's generator and permutation, the
+    step and the step time so far) atomically to ``path``."""
+    tmp = path.with_name(path.name + ".tmp")
+    torch.save({"args": {k: getattr(a, k) for k in RUN_ARGS}, "net": net.state_dict(),
+                "opt": opt.state_dict(), "rng": rng.bit_generator.state, "perm": perm, "pos": pos,
+                "step": step, "train_s": t_train}, tmp)
+    tmp.replace(path)
+
+
+def load_state(path: Path, a) -> dict | None:
+    """The state a run left at ``path``, or None when there is none; SystemExit naming the
+    argument when the state belongs to a run with other arguments."""
+    if not path.exists():
+        return None
+    st = torch.load(path, weights_only=False)
+    for k in RUN_ARGS:
+        if st["args"].get(k) != getattr(a, k):
+            raise SystemExit(f"fit-test: {path} belongs to a run with --{k.replace('_', '-')} "
+                             f"{st['args'].get(k)!r}, not {getattr(a, k)!r}; pick another --name "
+                             f"or delete {path.parent}")
+    return st
+
+
 def run(a) -> int:
     if a.threads:
         torch.set_num_threads(a.threads)
@@ -155,15 +187,26 @@ def run(a) -> int:
     out = Path(a.out) / a.name
     out.mkdir(parents=True, exist_ok=True)
     log = out / "log.jsonl"
-    log.write_text("")
     rng = np.random.default_rng(a.seed)
     perm, pos, step, t_train = rng.permutation(len(idx)), 0, 0, 0.0
+    state, last = load_state(out / STATE_FILE, a), {}
+    if state is None:
+        log.write_text("")
+    else:
+        net.load_state_dict(state["net"])
+        opt.load_state_dict(state["opt"])
+        rng.bit_generator.state = state["rng"]
+        perm, pos, step, t_train = state["perm"], state["pos"], state["step"], state["train_s"]
+        keep = [ln for ln in log.read_text().splitlines() if ln and json.loads(ln)["step"] <= step]
+        atomic_write_text(log, "".join(ln + "\n" for ln in keep))
+        last = json.loads(keep[-1]) if keep else {}
+        print(f"{a.name}: resumed at step {step} ({t_train / 60:.1f} min) from {out / STATE_FILE}",
+              flush=True)
     budget = 60.0 * a.minutes
 
     def done() -> bool:
         return step >= a.steps or (budget > 0 and t_train >= budget)
 
-    last = {}
     while not done():
         t0 = time.perf_counter()
         if pos + a.batch > len(perm):
@@ -189,6 +232,7 @@ def run(a) -> int:
                     "L_G_batch": round(float(L_G.detach()), 4), "grad_norm": round(float(gn), 3), **r}
             with open(log, "a") as fh:
                 fh.write(json.dumps(last) + "\n")
+            save_state(out / STATE_FILE, a, net, opt, rng, perm, pos, step, t_train)
             print(f"{a.name} step {step} ({t_train / 60:.1f} min): L1 {r['l1']:.4f} per freq "
                   + " / ".join(f"{x:.3f}" for x in r["pe_l1"]), flush=True)
     result = {"name": a.name, "args": vars(a), "obj_ids": obj_ids, "counts": counts,
