@@ -30,7 +30,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import platform
 import sys
 import time
@@ -43,7 +42,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from mrpe_dr.data import bop  # noqa: E402
 from mrpe_dr.data.dataset import QueryCropDataset, collate  # noqa: E402
-from mrpe_dr.fsio import atomic_write_text  # noqa: E402
+from mrpe_dr.fsio import atomic_open, atomic_write_text  # noqa: E402
 from mrpe_dr.geometry.encoding import positional_encoding_image  # noqa: E402
 from mrpe_dr.model.extractor import ExtractorConfig, FeatureExtractor  # noqa: E402
 from mrpe_dr.model.losses import feature_losses, per_frequency_l1  # noqa: E402
@@ -138,11 +137,10 @@ RUN_ARGS = ("dataset", "objs", "per_object", "mode", "width", "aug", "steps", "m
 def save_state(path: Path, a, net, opt, rng, perm, pos: int, step: int, t_train: float) -> None:
     """Write what a resume needs (network, AdamW, the sampler's generator and permutation, the
     step and the step time so far) atomically to ``path``."""
-    tmp = path.with_name(path.name + ".tmp")
-    torch.save({"args": {k: getattr(a, k) for k in RUN_ARGS}, "net": net.state_dict(),
-                "opt": opt.state_dict(), "rng": rng.bit_generator.state, "perm": perm, "pos": pos,
-                "step": step, "train_s": t_train}, tmp)
-    tmp.replace(path)
+    with atomic_open(path) as f:
+        torch.save({"args": {k: getattr(a, k) for k in RUN_ARGS}, "net": net.state_dict(),
+                    "opt": opt.state_dict(), "rng": rng.bit_generator.state, "perm": perm,
+                    "pos": pos, "step": step, "train_s": t_train}, f)
 
 
 def load_state(path: Path, a) -> dict | None:

@@ -158,6 +158,7 @@ def main(argv=None) -> int:
     from mrpe_dr.data import bop
     from mrpe_dr.demo import eval_argv
     from mrpe_dr.eval.features import evaluate_features
+    from mrpe_dr.fsio import atomic_write_json
     from mrpe_dr.train import TrainConfig, Trainer
 
     out = Path(a.out or f"runs/learning_speed/{a.name}")
@@ -216,9 +217,7 @@ def main(argv=None) -> int:
            **_feature_summary(rep, asym), "poses": poses,
            "wall_train_s": round(t_train, 1), "wall_eval_s": round(t_eval, 1),
            "cpu": cpu_name(), "cores": os.cpu_count(), "torch_threads": torch.get_num_threads()}
-    tmp = out / "learning_speed.json.tmp"
-    tmp.write_text(json.dumps(res, indent=1) + "\n")
-    os.replace(tmp, out / "learning_speed.json")
+    atomic_write_json(out / "learning_speed.json", res)
     s1 = poses.get(f"scene{a.scenes[0]}", {})
     pct = lambda v: "-" if v is None else f"{100 * v:.1f}"  # noqa: E731
     print(f"\n{a.name}: {trainer.step} steps, {res['samples_per_s']} samples/s ({res['cpu']}); "

@@ -24,6 +24,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+from .fsio import atomic_write_text
+
 __all__ = ["LLVMUnusableError", "find_libllvm", "ensure_usable_llvm"]
 
 _SEARCH_DIRS = (
@@ -140,8 +142,6 @@ def ensure_usable_llvm() -> None:
         except (OSError, ValueError):
             pass
         data[key] = "ok"
-        tmp = cache.with_suffix(f".tmp{os.getpid()}")
-        tmp.write_text(json.dumps(data))
-        os.replace(tmp, cache)
+        atomic_write_text(cache, json.dumps(data))
     except OSError:
         pass

@@ -16,12 +16,12 @@ an error naming the file and the tensor, not wrong poses or a failure deep in th
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
 import torch
 
 from .config import from_dict
+from .fsio import atomic_open
 
 __all__ = ["save_checkpoint", "load_checkpoint", "build_model", "CheckpointError",
            "check_objects", "check_finite", "first_non_finite"]
@@ -32,12 +32,9 @@ class CheckpointError(ValueError):
 
 
 def save_checkpoint(path, state: dict) -> Path:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + f".tmp{os.getpid()}")
-    torch.save(state, tmp)
-    os.replace(tmp, path)
-    return path
+    with atomic_open(path) as f:
+        torch.save(state, f)
+    return Path(path)
 
 
 def first_non_finite(state: dict) -> str | None:

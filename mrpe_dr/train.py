@@ -53,6 +53,7 @@ from .data.augment import occlusion_paste
 from .data.dataset import QueryCropDataset, collate
 from .data.meshes import load_meshes
 from .data.symmetries import symmetry_tensors
+from .fsio import atomic_write_text
 from .geometry import canonical_symmetric_pose
 from .model import MRPE, MRPEConfig
 from .model.extractor import FEATURE_SIZE
@@ -737,9 +738,7 @@ def _truncate_log(path: Path, step: int) -> None:
                 keep.append(line)
         except (ValueError, KeyError):
             continue
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text("".join(l + "\n" for l in keep))
-    os.replace(tmp, path)
+    atomic_write_text(path, "".join(l + "\n" for l in keep))
 
 
 def _plot(out: Path) -> None:

@@ -71,9 +71,10 @@ import trimesh
 
 from ..config import ConfigError, save_resolved, to_dict
 from ..data import bop
-from ..fsio import atomic_write_bytes, pid_alive
+from ..fsio import atomic_write_json, atomic_write_npz, remove_stale_tmp
 from ..geometry.camera import crop_box_from_bbox, crop_image, crop_intrinsics
 from ..geometry.encoding import positional_encoding_image
+from ..viz import save_png
 from . import carve as carve_mod
 from .fps import eligible_mask, select_references
 
@@ -218,51 +219,6 @@ def _annotations_hash(samples: list[dict]) -> str:
         for k in ("R", "t", "K", "bbox_obj", "visib_fract"):
             h.update(np.asarray(s[k], np.float64).tobytes())
     return h.hexdigest()
-
-
-def _tmp_name(path: Path) -> Path:
-    return path.with_name(f"{path.name}.tmp{os.getpid()}")
-
-
-def _atomic_bytes(path: Path, data: bytes) -> None:
-    atomic_write_bytes(path, data)
-
-
-def _atomic_npz(path: Path, arrays: dict) -> None:
-    import io
-
-    buf = io.BytesIO()
-    np.savez(buf, **arrays)
-    _atomic_bytes(path, buf.getvalue())
-
-
-def _atomic_json(path: Path, content) -> None:
-    _atomic_bytes(path, (json.dumps(content, indent=1, sort_keys=False) + "\n").encode())
-
-
-def _atomic_png(path: Path, rgb: np.ndarray) -> None:
-    import cv2
-
-    ok, buf = cv2.imencode(".png", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
-    if not ok:
-        raise RefsError(f"could not encode the contact sheet {path}")
-    _atomic_bytes(path, buf.tobytes())
-
-
-def _remove_stale_tmp(folder: Path) -> None:
-    """Delete ``*.tmp<pid>`` files left by runs that are no longer alive."""
-    if not folder.is_dir():
-        return
-    for p in folder.iterdir():
-        name = p.name
-        i = name.rfind(".tmp")
-        if i < 0 or not name[i + 4:].isdigit():
-            continue
-        if not pid_alive(int(name[i + 4:])):
-            try:
-                p.unlink()
-            except OSError:
-                pass
 
 
 # ---------------------------------------------------------------------------------------------
@@ -517,8 +473,8 @@ def _open_out(out: Path, stack) -> None:
     stack.enter_context(RunLock(out, ".refs.lock", "render-refs", error=RefsError))
     refs_dir = out / "refs"
     refs_dir.mkdir(parents=True, exist_ok=True)
-    _remove_stale_tmp(refs_dir)
-    _remove_stale_tmp(out)
+    remove_stale_tmp(refs_dir)
+    remove_stale_tmp(out)
 
 
 def _start_meta(run: _Run, meta_path: Path) -> tuple[dict, dict]:
@@ -628,14 +584,14 @@ def _write_object(run: _Run, obj_id: int, arrays: dict, mesh) -> str | None:
     npz / ply whose fingerprint / hash disagrees with refs.json, which load_refs /
     load_carved_meshes reject."""
     cfg, out = run.cfg, run.out
-    _atomic_npz(refs_npz_path(out, obj_id), arrays)
+    atomic_write_npz(refs_npz_path(out, obj_id), arrays)
     mesh_sha = None
     if cfg.mesh_less:
         ply_path = carved_mesh_path(out, obj_id)
         bop.write_ply(ply_path, mesh.vertices, mesh.faces)
         mesh_sha = _file_record(ply_path, {})["sha256"]
     if cfg.contact_sheet:
-        _atomic_png(contact_sheet_path(out, obj_id), contact_sheet(
+        save_png(contact_sheet_path(out, obj_id), contact_sheet(
             arrays["image"], arrays["coords"], arrays["mask_modal"], arrays["mask_amodal"],
             cfg.n_freqs, arrays["source"]))
     return mesh_sha
@@ -695,11 +651,11 @@ def _build_references(cfg: RefsConfig, stack) -> dict:
             continue
         objects[str(obj_id)] = _make_object(run, obj_id, samples, chosen, inputs, fp)
         meta["objects"] = dict(sorted(objects.items(), key=lambda kv: int(kv[0])))
-        _atomic_json(meta_path, meta)
+        atomic_write_json(meta_path, meta)
         summary["rendered"].append(obj_id)
     bar.close()
     meta["objects"] = dict(sorted(objects.items(), key=lambda kv: int(kv[0])))
-    _atomic_json(meta_path, meta)
+    atomic_write_json(meta_path, meta)
     save_resolved(cfg, out, "config.yaml")
     return summary
 

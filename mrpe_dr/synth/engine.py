@@ -18,6 +18,7 @@ import numpy as np
 
 from mrpe_dr.config import save_resolved, to_dict
 from mrpe_dr.data import bop
+from mrpe_dr.fsio import atomic_write_text, remove_stale_tmp
 
 from .annotate import DISTRACTOR_ID0, Annotator, _touches_border
 from .config import (_RESUMABLE_KEYS, TEST_SCENES, SynthConfig, SynthError, _diff_keys,
@@ -31,10 +32,8 @@ _FORMAT_VERSION = 1
 
 
 def _save_json(path: str | os.PathLike, content: Any) -> None:
-    """Atomic JSON write (temporary file in the same folder, fsync, ``os.replace``) in
-    bop_toolkit's layout (one sorted top-level entry per line)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
+    """Atomic JSON write (:func:`mrpe_dr.fsio.atomic_write_text`) in bop_toolkit's layout (one
+    sorted top-level entry per line)."""
     if isinstance(content, dict):
         items = sorted(content.items(), key=lambda kv: kv[0])
         body = ",\n".join(f"  {json.dumps(str(k))}: {json.dumps(v, sort_keys=True)}"
@@ -42,12 +41,7 @@ def _save_json(path: str | os.PathLike, content: Any) -> None:
         text = "{\n" + body + ("\n" if items else "") + "}\n"
     else:
         text = json.dumps(content, sort_keys=True, indent=1) + "\n"
-    tmp = path.with_name("." + path.name + f".{os.getpid()}.tmp")
-    with open(tmp, "w", encoding="utf-8") as f:
-        f.write(text)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+    atomic_write_text(path, text)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -315,11 +309,13 @@ def write_contact_sheet(root: str | os.PathLike, split: str, n_images: int = 12,
 
 
 def _remove_stale_temps(folder: Path) -> int:
-    """Delete the temporary files (``.<name>.<x>.tmp``) that an interrupted atomic write left in
-    ``folder`` and its sub-folders; returns how many."""
-    n = 0
+    """Delete the temporary files that an interrupted atomic write left in ``folder`` and its
+    sub-folders: ``<name>.tmp<pid>`` of a process that is gone (:mod:`mrpe_dr.fsio`), and the
+    ``.<name>.<x>.tmp`` of folders written before every write went through it; returns how
+    many."""
     if not folder.is_dir():
         return 0
+    n = remove_stale_tmp(folder, recursive=True)
     for dirpath, _, files in os.walk(folder):
         for f in files:
             if f.startswith(".") and f.endswith(".tmp"):

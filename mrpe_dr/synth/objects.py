@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import math
 import os
-import shutil
 import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -17,6 +16,7 @@ import numpy as np
 import trimesh
 
 from mrpe_dr.data import bop
+from mrpe_dr.fsio import atomic_copy
 
 from .appearance import _srgb_to_linear
 from .config import SynthConfig, SynthError
@@ -183,10 +183,10 @@ def load_objects(cfg: SynthConfig, dataset_root: str | os.PathLike | None = None
             infos = bop.load_models_info(folder / "models_info.json")
             for oid in raw:
                 ply = folder / f"obj_{oid:06d}.ply"
-                _atomic_copy(ply, out / ply.name)
+                atomic_copy(ply, out / ply.name)
                 tf = bop.read_ply(ply)["texture_file"]
                 if tf and (folder / tf).is_file():
-                    _atomic_copy(folder / tf, out / Path(tf).name)
+                    atomic_copy(folder / tf, out / Path(tf).name)
             bop.save_models_info(out / "models_info.json", {k: infos[k] for k in raw})
     if not raw:
         raise SynthError(f"key 'objects': {src} gave no objects")
@@ -217,12 +217,6 @@ def _subset(objs: dict, ids: list[int], src: str) -> dict:
         raise SynthError(f"key 'obj_ids': {missing} not among the objects of {src} "
                          f"({sorted(objs)})")
     return {k: objs[k] for k in sorted(set(ids))}
-
-
-def _atomic_copy(src: Path, dst: Path) -> None:
-    tmp = dst.with_name("." + dst.name + f".{os.getpid()}.tmp")
-    shutil.copyfile(src, tmp)
-    os.replace(tmp, dst)
 
 
 # ----------------------------------------------------------------------------------------------

@@ -31,7 +31,6 @@ from __future__ import annotations
 
 import functools
 import hashlib
-import io
 import json
 import os
 from pathlib import Path
@@ -210,16 +209,14 @@ def write_refs(refs: dict, out_dir) -> Path:
     """Write embedded references (``{"meta_json", "objects"}``) as a references folder
     (``refs.json`` + ``refs/obj_XXXXXX.npz``) that :func:`mrpe_dr.refs.render_refs.load_refs`
     reads; refs.json last, each file atomically."""
-    from ..fsio import atomic_write_bytes, atomic_write_text
+    from ..fsio import atomic_write_npz, atomic_write_text
 
     out_dir = Path(out_dir)
     meta = json.loads(refs["meta_json"])
     for oid, arrs in refs["objects"].items():
         entry = meta["objects"][str(int(oid))]
-        buf = io.BytesIO()
-        np.savez(buf, **{k: (v.numpy() if torch.is_tensor(v) else np.asarray(v))
-                         for k, v in arrs.items()})
-        atomic_write_bytes(out_dir / entry["file"], buf.getvalue())
+        atomic_write_npz(out_dir / entry["file"], {
+            k: (v.numpy() if torch.is_tensor(v) else np.asarray(v)) for k, v in arrs.items()})
     atomic_write_text(out_dir / "refs.json", json.dumps(meta, indent=1))
     return out_dir
 

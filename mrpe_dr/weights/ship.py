@@ -24,8 +24,9 @@ every replacement stays in git history.
 from __future__ import annotations
 
 import argparse
+import hashlib
+import io
 import json
-import os
 import platform
 import shlex
 import subprocess
@@ -118,24 +119,14 @@ def _read_metrics(d) -> dict:
         raise ShipError(f"--eval-dir {d}: {p} is not valid JSON: {e}") from e
 
 
-def _atomic_torch_save(obj, path: Path) -> None:
-    tmp = path.with_name(path.name + f".tmp{os.getpid()}")
-    try:
-        torch.save(obj, tmp)
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
-
-
 def ship(checkpoint, eval_dirs=(), name: str = "procedural9", out_dir=None, dtype: str = "fp16",
          refs=None, objects_seed: int = 0, train_command: str | None = None,
          cpu: str | None = None, max_mb: float = MAX_MB, command: str | None = None) -> dict:
     """Write ``<out_dir>/<name>.pt`` and its sidecar (module docstring); returns the sidecar."""
     from ..checkpoint import CheckpointError, load_checkpoint
-    from ..fsio import atomic_write_text
+    from ..fsio import atomic_write_bytes, atomic_write_text
     from ..synth.procedural import OBJECT_NAMES
-    from . import WEIGHTS_DIR, file_sha256, load_shipped, procedural_mesh_hashes
+    from . import WEIGHTS_DIR, load_shipped, procedural_mesh_hashes
 
     if dtype not in DTYPES:
         raise ShipError(f"--dtype: expected one of {sorted(DTYPES)}, got {dtype!r}")
@@ -172,33 +163,28 @@ def ship(checkpoint, eval_dirs=(), name: str = "procedural9", out_dir=None, dtyp
            "dataset": str(ck.get("dataset") or ""), "config": cfg, "step": int(ck.get("step", 0)),
            "train_time_s": float(ck.get("train_time_s", 0.0)), "weights_dtype": dtype,
            "refs": packed}
-    out_dir.mkdir(parents=True, exist_ok=True)
     pt = out_dir / f"{name}.pt"
-    tmp = out_dir / f".{name}.pt.new{os.getpid()}"
-    try:
-        torch.save(doc, tmp)
-        mb = tmp.stat().st_size / 1e6
-        if mb > max_mb:
-            raise ShipError(f"{pt}: {mb:.1f} MB is over the limit of {max_mb:g} MB for a shipped "
-                            f"model (issue 29); ship a smaller model (or --dtype fp16)")
-        sha = file_sha256(tmp)
-        side = {
-            "name": name, "file": pt.name, "sha256": sha, "size_bytes": tmp.stat().st_size,
-            "weights_dtype": dtype,
-            "command": command or shlex.join([sys.executable, "-m", "mrpe_dr.weights.ship",
-                                              "--checkpoint", str(checkpoint)]),
-            "train_command": train_command, "source_checkpoint": str(checkpoint),
-            "git_commit": git_commit(), "config": cfg,
-            "train_minutes": round(float(ck.get("train_time_s", 0.0)) / 60.0, 2),
-            "step": int(ck.get("step", 0)), "cpu": cpu or cpu_name(), "obj_ids": obj_ids,
-            "procedural_meshes": {"seed": int(objects_seed), "sha256": {
-                str(k): v for k, v in procedural_mesh_hashes(objects_seed, obj_ids).items()}},
-            "tests": tests,
-        }
-        os.replace(tmp, pt)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
+    buf = io.BytesIO()
+    torch.save(doc, buf)
+    data = buf.getvalue()
+    mb = len(data) / 1e6
+    if mb > max_mb:
+        raise ShipError(f"{pt}: {mb:.1f} MB is over the limit of {max_mb:g} MB for a shipped "
+                        f"model (issue 29); ship a smaller model (or --dtype fp16)")
+    side = {
+        "name": name, "file": pt.name, "sha256": hashlib.sha256(data).hexdigest(),
+        "size_bytes": len(data), "weights_dtype": dtype,
+        "command": command or shlex.join([sys.executable, "-m", "mrpe_dr.weights.ship",
+                                          "--checkpoint", str(checkpoint)]),
+        "train_command": train_command, "source_checkpoint": str(checkpoint),
+        "git_commit": git_commit(), "config": cfg,
+        "train_minutes": round(float(ck.get("train_time_s", 0.0)) / 60.0, 2),
+        "step": int(ck.get("step", 0)), "cpu": cpu or cpu_name(), "obj_ids": obj_ids,
+        "procedural_meshes": {"seed": int(objects_seed), "sha256": {
+            str(k): v for k, v in procedural_mesh_hashes(objects_seed, obj_ids).items()}},
+        "tests": tests,
+    }
+    atomic_write_bytes(pt, data)
     atomic_write_text(out_dir / f"{name}.json", json.dumps(side, indent=1) + "\n")
     load_shipped(path=pt)  # the file as a user will load it: every check
     return side

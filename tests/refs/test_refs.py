@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 import torch
 
+from mrpe_dr import fsio
 from mrpe_dr.data import bop
 from mrpe_dr.geometry.camera import crop_box_from_bbox, crop_image, crop_intrinsics, project_points
 from mrpe_dr.refs import render_refs as rr
@@ -153,23 +154,24 @@ def test_rerun_skips_up_to_date_objects_and_redoes_changed_ones(dataset_copy, tm
 def test_interrupted_run_leaves_complete_files_only(tiny_dataset, tmp_path, monkeypatch):
     out = tmp_path / "out"
     cfg = RefsConfig(dataset=str(tiny_dataset["root"]), out=str(out), progress=False)
-    real = rr._atomic_bytes
+    real = fsio.atomic_write_bytes  # every file of the references is written through it
     calls = {"n": 0}
 
     def dying_write(path, data):
         # the npz of object 2 dies half-way: half the bytes reach the temporary file
         if path.name == "obj_000002.npz":
-            tmp = rr._tmp_name(path)
+            tmp = fsio.tmp_path_for(path)
             tmp.write_bytes(data[: len(data) // 2])
             tmp.rename(path.with_name(path.name + ".tmp999999"))  # as left by a killed pid
             raise KeyboardInterrupt
         calls["n"] += 1
         return real(path, data)
 
-    monkeypatch.setattr(rr, "_atomic_bytes", dying_write)
+    monkeypatch.setattr(fsio, "atomic_write_bytes", dying_write)
     with pytest.raises(KeyboardInterrupt):
         build_references(cfg)
-    monkeypatch.setattr(rr, "_atomic_bytes", real)
+    monkeypatch.setattr(fsio, "atomic_write_bytes", real)
+    assert calls["n"] > 0
     assert rr.refs_npz_path(out, 1).is_file() and not rr.refs_npz_path(out, 2).exists()
     meta = json.loads((out / "refs.json").read_text())
     assert list(meta["objects"]) == ["1"]

@@ -398,11 +398,17 @@ def test_resume_gives_identical_files(dataset, models_dir, tmp_path):
     # come back from the scene JSONs); stray temporary files of atomic writes are removed
     before = bop.load_scene_gt(bop.scene_gt_path(out, "train_pbr", 0))
     (s0 / ".synth_progress.jsonl").unlink()
-    stray = s0 / "mask" / ".000000_000000.png.x1y2.tmp"
+    stray = s0 / "mask" / ".000000_000000.png.x1y2.tmp"  # the naming of older versions
     stray.write_bytes(b"half")
+    stray_dead = s0 / "rgb" / "000000.png.tmp999999"  # mrpe_dr.fsio's, of a pid that is gone
+    stray_dead.write_bytes(b"half")
+    stray_live = s0 / "rgb" / f"000000.png.tmp{os.getpid()}"  # a writer that is still alive
+    stray_live.write_bytes(b"half")
     r3 = G.generate(cfg, progress=False, log=lambda s: None)
     assert r3["rendered"] == 0 and r3["skipped"] == 8
-    assert not stray.exists()
+    assert not stray.exists() and not stray_dead.exists()
+    assert stray_live.exists()
+    stray_live.unlink()
     after = bop.load_scene_gt(bop.scene_gt_path(out, "train_pbr", 0))
     assert sorted(after) == sorted(before)
     for im in before:

@@ -19,10 +19,6 @@ MM_PER_M = 1000.0
 # low-level helpers
 # ----------------------------------------------------------------------------------------------
 
-def _atomic_write_bytes(path, data: bytes) -> None:
-    atomic_write_bytes(path, data)
-
-
 def _read_bytes(path, what: str = "file") -> bytes:
     path = os.fspath(path)
     if not os.path.isfile(path):
@@ -74,7 +70,7 @@ def _save_json(path, content) -> None:
         data = _dump_json_bytes(content)
     except (TypeError, ValueError) as e:
         raise BopError(f"content is not JSON-serialisable: {e}", path) from None
-    _atomic_write_bytes(path, data)
+    atomic_write_bytes(path, data)
 
 
 def _int_keys(d: dict, path, what: str) -> dict:

@@ -7,8 +7,9 @@ import os
 import cv2
 import numpy as np
 
+from ...fsio import atomic_write_bytes
 from .errors import BopError, _is_number
-from .files import MM_PER_M, _atomic_write_bytes, _read_bytes
+from .files import MM_PER_M, _read_bytes
 
 
 # ----------------------------------------------------------------------------------------------
@@ -38,7 +39,7 @@ def _imwrite(path, im) -> None:
     ok, buf = cv2.imencode(ext, im, params)
     if not ok:
         raise BopError("could not encode image", path)
-    _atomic_write_bytes(path, buf.tobytes())
+    atomic_write_bytes(path, buf.tobytes())
 
 
 def load_mask(path) -> np.ndarray:

@@ -10,8 +10,9 @@ from typing import Mapping
 
 import numpy as np
 
+from ...fsio import atomic_write_bytes
 from .errors import BopError, _arr_out, _fail, checked_number, checked_vector, required_field
-from .files import (MM_PER_M, _atomic_write_bytes, _int_keys, _json_value, _read_bytes, _save_json,
+from .files import (MM_PER_M, _int_keys, _json_value, _read_bytes, _save_json,
                     load_json)
 from .paths import model_path
 
@@ -295,7 +296,7 @@ def write_ply(path, pts_m, faces=None, normals=None, colors=None, texcoords=None
         head += [f"element face {len(fa)}", "property list uchar int vertex_indices"]
     head.append("end_header")
     header = ("\n".join(head) + "\n").encode("ascii")
-    _atomic_write_bytes(path, header + vert.tobytes() + face_bytes)
+    atomic_write_bytes(path, header + vert.tobytes() + face_bytes)
 
 
 def load_model(root, obj_id: int) -> dict:

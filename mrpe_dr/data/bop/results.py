@@ -8,8 +8,9 @@ from typing import Iterable, Mapping
 
 import numpy as np
 
+from ...fsio import atomic_write_bytes
 from .errors import BopError, _arr_out, checked_number, required_field
-from .files import MM_PER_M, _atomic_write_bytes, _read_bytes
+from .files import MM_PER_M, _read_bytes
 
 RESULTS_HEADER = "scene_id,im_id,obj_id,score,R,t,time"
 
@@ -98,7 +99,7 @@ def save_results_csv(path, rows: Iterable[Mapping]) -> None:
     """Write a BOP19 results CSV from rows dict(scene_id, im_id, obj_id, score, R (3,3),
     t (3,) metres, time seconds (default -1)); t is written in mm."""
     lines = [RESULTS_HEADER] + _format_result_rows(rows, path)
-    _atomic_write_bytes(path, ("\n".join(lines) + "\n").encode("utf-8"))
+    atomic_write_bytes(path, ("\n".join(lines) + "\n").encode("utf-8"))
 
 
 class ResultsWriter:
