@@ -40,9 +40,9 @@ Files, under the output folder ``out``:
 Up-to-date check: an object is skipped when ``refs.json`` holds its fingerprint (sha256 of the
 format version, the config keys that change the result, the object's annotations in the split and
 the content of every input file), and its npz (with the same fingerprint inside) and other files
-exist. All files are written to a temporary name and renamed (``os.replace``), ``refs.json``
-after each object, so a killed run leaves complete files or none; stale temporary files of dead
-runs are removed at the next start.
+exist. All files are written atomically (:mod:`mrpe_dr.fsio`), ``refs.json`` after each object,
+so a killed run leaves complete files or none; stale temporary files of dead runs are removed at
+the next start.
 
 Mesh-less setting (``mesh_less: true``, DProST): no model file is read. The M references' full
 (amodal) masks ``mask/`` are cropped with their boxes at ``carve_mask_size`` pixels, a visual hull
@@ -184,7 +184,7 @@ def carved_mesh_path(out_dir, obj_id: int) -> Path:
 
 
 # ---------------------------------------------------------------------------------------------
-# small helpers: image size from the header, hashing, atomic writes
+# small helpers: image size from the header, hashing
 # ---------------------------------------------------------------------------------------------
 
 def image_size(path) -> tuple[int, int]:
