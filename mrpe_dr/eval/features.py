@@ -2,6 +2,7 @@
 
     python -m mrpe_dr.eval.features --checkpoint runs/demo/train/last.pt --dataset data/demo \
         [--split test] [--scene-ids 1] [--out DIR]
+    python -m mrpe_dr.eval.features --compare runs/a/train/features_test runs/b/train/features_test
 
 Pose metrics say *whether* the poses are right; this says whether the geometric feature they are
 computed from is. Every ground-truth instance of the split (``visib_fract >= --min-visib``) is
@@ -38,6 +39,11 @@ jitter), run through the extractor, and compared with the ground truth rendered 
   L1 of ``G_q`` against ``2 color - 1``.
 
 Per-object values are means over the object's instances; ``all`` is the mean over objects.
+
+``--compare A B ...`` (features.json files or the folders holding them) judges a lever the way
+issue 28 asks: per object, the coarse (2^0 alone) / gated coordinate error and the 2^0 PE L1 of
+every report side by side, and each one's difference to the first; it says so when the reports
+were not scored on the same instances (dataset, split, scenes, instances per object).
 Writes ``features.json`` and ``features.png`` (rows: crop, true coordinates, predicted
 coordinates, error map up to 0.1 d — white is >= 0.1 d) into ``--out`` (default: beside the
 checkpoint, ``features_<split>``).
@@ -57,7 +63,7 @@ import torch
 from ..geometry.encoding import GATE_AMPLITUDE
 from ..model.extractor import FEATURE_SIZE
 
-__all__ = ["coord_errors", "mask_iou", "evaluate_features", "main"]
+__all__ = ["coord_errors", "mask_iou", "evaluate_features", "compare_reports", "main"]
 
 
 def coord_errors(pred: torch.Tensor, gt: torch.Tensor, mask: torch.Tensor,
@@ -408,14 +414,84 @@ def _per_object_lines(rep: dict) -> list[str]:
     return lines
 
 
+def _comparable(reps: list[dict]) -> list[str]:
+    """What differs between the reports in what was scored (empty: the same instances)."""
+    out = []
+    for key in ("dataset", "split", "scene_ids", "feature", "n_freqs", "min_amplitude"):
+        vals = [r.get(key) for r in reps]
+        if any(v != vals[0] for v in vals[1:]):
+            out.append(f"{key} {' vs '.join(map(str, vals))}")
+    ns = [{o: v["n"] for o, v in r["per_object"].items()} for r in reps]
+    if any(n != ns[0] for n in ns[1:]):
+        out.append("instances per object " + " vs ".join(
+            "/".join(str(n.get(o, 0)) for o in sorted(ns[0], key=int)) for n in ns))
+    return out
+
+
+def compare_reports(reps: list[dict], names: list[str]) -> str:
+    """Markdown: per object (and ``all``), the coarse / gated coordinate error (% d) and the 2^0
+    PE L1 of each report of :func:`evaluate_features`, and its difference to the first report
+    (negative: better than the first). ``names`` label the reports (one per report)."""
+    if len(reps) < 2 or len(names) != len(reps):
+        raise ValueError(f"compare_reports: need two or more reports and a name each, got "
+                         f"{len(reps)} reports and {len(names)} names")
+    pe = all("pe_l1" in r["all"] and "coord_err_rel_by_k" in r["all"] for r in reps)
+    if not pe:
+        raise ValueError("compare_reports: every report must be of a PE model (pe_l1, coord_err_rel_by_k)")
+    lines = ["feature quality compared (coarse = 2^0 alone / gated decode, % d; 2^0 PE L1; "
+             "d = difference to the first report):", ""]
+    lines += [f"- {n}: {r['checkpoint']} (step {r['step']})" for n, r in zip(names, reps)]
+    diff = _comparable(reps)
+    if diff:
+        lines += ["", "**not scored on the same instances**: " + "; ".join(diff)]
+    head = "| object | " + " | ".join(f"{n}: coarse / gated / 2^0 L1" for n in names)
+    head += " | " + " | ".join(f"d {n}: gated / 2^0 L1" for n in names[1:]) + " |"
+    lines += ["", head, "|" + "---|" * (head.count("|") - 1)]
+    objs = [o for o in reps[0]["per_object"] if all(o in r["per_object"] for r in reps)]
+
+    def cells(r: dict) -> tuple[float, float, float]:
+        return r["coord_err_rel_by_k"][0], r["coord_err_rel_gated"], r["pe_l1"][0]
+
+    for o in objs + ["all"]:
+        vals = [cells(r["all"] if o == "all" else r["per_object"][o]) for r in reps]
+        row = f"| {o} | " + " | ".join(f"{c:.1f} / {g:.1f} / {l:.3f}" for c, g, l in vals)
+        row += " | " + " | ".join(f"{g - vals[0][1]:+.1f} / {l - vals[0][2]:+.3f}"
+                                  for _, g, l in vals[1:]) + " |"
+        lines.append(row)
+    lines += ["", "PE L1 per frequency 2^0.. (all): " + "; ".join(
+        f"{n} " + " / ".join(f"{x:.3f}" for x in r["all"]["pe_l1"]) for n, r in zip(names, reps))]
+    return "\n".join(lines)
+
+
+def _load_report(path: str) -> dict:
+    p = Path(path)
+    p = p / "features.json" if p.is_dir() else p
+    if not p.is_file():
+        raise FileNotFoundError(f"--compare {path}: no features.json there (the output of "
+                                f"`python -m mrpe_dr.eval.features --checkpoint ...`)")
+    try:
+        rep = json.loads(p.read_text())
+    except ValueError as e:
+        raise FileNotFoundError(f"--compare {path}: {p} is not valid JSON: {e}") from None
+    if not isinstance(rep, dict) or "all" not in rep or "per_object" not in rep:
+        raise FileNotFoundError(f"--compare {path}: {p} is not a features report (keys 'all', "
+                                f"'per_object' expected)")
+    return rep
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(
         prog="python -m mrpe_dr.eval.features", formatter_class=argparse.RawDescriptionHelpFormatter,
         description="Feature quality of a checkpoint's extractor (coordinate error in mm, mask IoU, "
                     "PE error per frequency) on a BOP split with ground truth.",
         epilog=__doc__.split("\n\n", 2)[2])
-    p.add_argument("--checkpoint", required=True, help="training checkpoint (last.pt)")
-    p.add_argument("--dataset", required=True, help="BOP dataset folder")
+    p.add_argument("--checkpoint", help="training checkpoint (last.pt); required unless --compare")
+    p.add_argument("--dataset", help="BOP dataset folder; required unless --compare")
+    p.add_argument("--compare", nargs="+", metavar="REPORT", default=None,
+                   help="instead of scoring: compare two or more features.json files (or their "
+                        "folders) per object, each against the first")
+    p.add_argument("--names", nargs="+", default=None,
+                   help="with --compare: a label per report (default: the folder names)")
     p.add_argument("--split", default="test", help="split with ground truth (default test)")
     p.add_argument("--scene-ids", type=int, nargs="*", default=None, help="only these scenes")
     p.add_argument("--min-visib", type=float, default=0.1, help="skip less visible instances")
@@ -426,6 +502,10 @@ def main(argv: list[str] | None = None) -> int:
                         f"default {GATE_AMPLITUDE})")
     p.add_argument("--out", default=None, help="output folder (default <checkpoint dir>/features_<split>)")
     a = p.parse_args(argv)
+    if a.compare is not None:
+        return _compare_main(p, a)
+    if not a.checkpoint or not a.dataset:
+        p.error("--checkpoint and --dataset are required (or --compare REPORT REPORT ...)")
     from ..checkpoint import CheckpointError
     from ..data.bop import BopError
     from ..fsio import atomic_write_text
@@ -447,6 +527,30 @@ def main(argv: list[str] | None = None) -> int:
     print(text)
     print(f"\nwrote {out / 'features.json'}, {out / 'features.md'}"
           + (f", {out / 'features.png'}" if pic is not None else ""))
+    return 0
+
+
+def _report_name(path: str) -> str:
+    """A report's default label: the run folder of ``<run>/train/features_<split>[/features.json]``,
+    else the report's folder name."""
+    p = Path(path)
+    p = p.parent if p.name == "features.json" else p
+    if p.name.startswith("features_") and p.parent.name == "train":
+        return p.parent.parent.name
+    return p.name
+
+
+def _compare_main(p: argparse.ArgumentParser, a) -> int:
+    if len(a.compare) < 2:
+        p.error("--compare needs two or more reports")
+    names = a.names or [_report_name(c) for c in a.compare]
+    if len(names) != len(a.compare):
+        p.error(f"--names: {len(names)} names for {len(a.compare)} reports")
+    try:
+        print(compare_reports([_load_report(c) for c in a.compare], names))
+    except (FileNotFoundError, ValueError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
     return 0
 
 

@@ -156,3 +156,44 @@ def test_decode_by_k_and_gate_see_an_unlearnt_frequency(tiny_ds, tiny_ckpt, monk
     # the gate (amplitude 0.2 < 0.5) drops the finest frequency: as good as k = 2
     assert a["coord_err_rel_gated"] == pytest.approx(by_k[1], abs=0.05)
     assert "amplitude-gated decode" in ef.format_report(rep)
+
+
+def _report(coarse: float, gated: float, l1_0: float, n: int = 5, scenes=(1, 2)) -> dict:
+    row = {"n": n, "coord_err_rel_by_k": [coarse, 30.0, 31.0], "coord_err_rel_gated": gated,
+           "pe_l1": [l1_0, 0.6, 0.62]}
+    return {"checkpoint": "ck.pt", "step": 10, "dataset": "d", "split": "test",
+            "scene_ids": list(scenes), "feature": "pe", "n_freqs": 3, "min_amplitude": 0.8,
+            "per_object": {"1": dict(row), "2": dict(row, coord_err_rel_gated=gated + 2.0)},
+            "all": dict(row, n=2 * n, coord_err_rel_gated=gated + 1.0)}
+
+
+def test_compare_reports_differences_and_comparability(tmp_path, capsys):
+    a, b = _report(20.0, 22.0, 0.40), _report(18.5, 20.5, 0.35)
+    text = ef.compare_reports([a, b], ["base", "lever"])
+    rows = {line.split("|")[1].strip(): line for line in text.splitlines() if line.startswith("| ")}
+    assert "20.0 / 22.0 / 0.400" in rows["1"] and "18.5 / 20.5 / 0.350" in rows["1"]
+    assert rows["1"].rstrip().endswith("-1.5 / -0.050 |")  # gated 20.5 - 22.0, L1 0.35 - 0.40
+    assert rows["2"].rstrip().endswith("-1.5 / -0.050 |") and "24.0" in rows["2"]
+    assert rows["all"].rstrip().endswith("-1.5 / -0.050 |")
+    assert "not scored on the same instances" not in text
+    other = _report(18.5, 20.5, 0.35, n=4, scenes=(1,))
+    text = ef.compare_reports([a, other], ["base", "lever"])
+    assert "not scored on the same instances" in text
+    assert "scene_ids [1, 2] vs [1]" in text and "instances per object 5/5 vs 4/4" in text
+    with pytest.raises(ValueError):
+        ef.compare_reports([a], ["base"])
+    # the command line: folders or files, labelled by the run folder
+    for name, rep in (("base", a), ("lever", b)):
+        d = tmp_path / name / "train" / "features_test"
+        d.mkdir(parents=True)
+        (d / "features.json").write_text(json.dumps(rep))
+    assert ef.main(["--compare", str(tmp_path / "base/train/features_test"),
+                    str(tmp_path / "lever/train/features_test/features.json")]) == 0
+    out = capsys.readouterr().out
+    assert "| base: coarse / gated / 2^0 L1 | lever: coarse / gated / 2^0 L1 | d lever:" in out
+    assert ef.main(["--compare", str(tmp_path / "base"), str(tmp_path / "missing")]) == 2
+    assert "no features.json" in capsys.readouterr().err
+    with pytest.raises(SystemExit):  # one report is nothing to compare
+        ef.main(["--compare", str(tmp_path / "base/train/features_test")])
+    with pytest.raises(SystemExit):  # no checkpoint and no --compare
+        ef.main(["--dataset", "d"])
