@@ -1,230 +1,39 @@
-"""`just train`: the MRPE training program (CPU by default; torchrun for DistributedDataParallel).
-
-    python -m mrpe_dr.train --config configs/train.yaml data.dataset=data/procedural ...
-    torchrun --nproc_per_node 2 -m mrpe_dr.train --config configs/train.yaml ...
-
-One step: a batch of zoom-in query crops (dynamic zoom-in + colour jitter in the dataset) ->
-GT coordinates and amodal masks rendered for the whole batch with one Mitsuba
-:class:`~mrpe_dr.render.FeatureRenderer` call at the 64x64 crop intrinsics -> occlusion
-augmentation (paste another sample's object; modal mask shrinks, amodal kept) -> the MRPE forward
-(extractor, multi-reference head + Algorithm 1 over the M offline references, medoid,
-``n_iters_train`` single-reference iterations with F_m rendered by Mitsuba) -> loss (lambda
-(L_G + L_E + L_M) + grid losses of every candidate and refined pose) -> AdamW, cosine schedule.
-
-Reproducibility and resume: the data order is a pure function of ``(seed, epoch)`` and every
-augmentation of ``(seed, epoch, index)`` or ``(seed, step)``, so ``resume`` from the atomic
-checkpoint ``<out>/last.pt`` (model, optimizer, scheduler, step; written every ``ckpt_every``
-steps, at the end, and on Ctrl-C at the step it stopped at) continues exactly where an
-uninterrupted run would be. Outputs in ``out``: ``config.yaml``, ``log.jsonl`` (one line per
-logged step), ``loss.png``, ``last.pt`` and, with ``snapshot_every``, the weights at every that
-many steps in ``snapshots/`` (for learning curves). ``run.json`` is the run's identity (the
-config but for :data:`RESUMABLE_KEYS`, the digest of the dataset's annotations, the references'
-index): resuming with another one is refused, and ``.run.lock`` keeps a second trainer out of the
-folder (:mod:`mrpe_dr.runs`).
-
-Scale-out: under ``torchrun`` (``WORLD_SIZE > 1``) the model is wrapped in
-DistributedDataParallel (gloo on CPU, nccl on CUDA); each rank takes its own slice of every
-global batch and renders its own F_m; rank 0 writes logs and checkpoints.
-"""
+"""The :class:`Trainer` of `just train` (:mod:`mrpe_dr.train`, whose docstring says what one step
+does and how a run resumes): it builds the data, the references, the renderer of the targets,
+the network, the loss and AdamW from a :class:`~mrpe_dr.train.config.TrainConfig`, and
+:meth:`Trainer.run` trains, checkpoints, logs and resumes."""
 
 from __future__ import annotations
 
-import argparse
 import contextlib
-import json
 import math
 import os
 import sys
 import time
 from contextlib import contextmanager
-from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Literal, Optional
 
 import torch
 import torch.distributed as dist
 
-from . import runs
-from .runs import cli_call
-from .checkpoint import load_checkpoint, save_checkpoint
-from .config import ConfigError, add_config_args, load_config, save_resolved, to_dict
-from .data import bop
-from .data.augment import occlusion_paste
-from .data.dataset import QueryCropDataset, collate
-from .data.meshes import load_meshes
-from .data.symmetries import symmetry_tensors
-from .fsio import atomic_write_text
-from .geometry import canonical_symmetric_pose
-from .model import MRPE, MRPEConfig
-from .model.extractor import FEATURE_SIZE
-from .refs.bank import reference_bank
-from .render import Variant
-from .model.losses import LossConfig, MRPELoss
+from .. import runs
+from ..checkpoint import load_checkpoint, save_checkpoint
+from ..config import ConfigError, save_resolved, to_dict
+from ..data import bop
+from ..data.augment import occlusion_paste
+from ..data.dataset import QueryCropDataset, collate
+from ..data.meshes import load_meshes
+from ..data.symmetries import symmetry_tensors
+from ..geometry import canonical_symmetric_pose
+from ..model import MRPE
+from ..model.extractor import FEATURE_SIZE
+from ..model.losses import MRPELoss
+from ..refs.bank import reference_bank
+from .config import RESUMABLE_KEYS, TrainConfig
+from .log import append_jsonl, last_logged_step, plot_log, truncate_log
+from .schedule import OCCLUSION_SEED_STRIDE, StepSampler, lr_factor, lr_lambda
 
-__all__ = ["DataConfig", "AugConfig", "OptimConfig", "TrainConfig", "Trainer", "main",
-           "EPOCH_SEED_STRIDE", "OCCLUSION_SEED_STRIDE"]
-
-
-@dataclass
-class DataConfig:
-    """Where the training data and the offline references are."""
-
-    dataset: str = "data/procedural"
-    """BOP dataset folder (models/, train split)."""
-    split: str = "train_pbr"
-    """Training split."""
-    refs: str = ""
-    """Offline references folder (`just render-refs` output); empty: <dataset>/refs."""
-    obj_ids: Optional[tuple[int, ...]] = None
-    """Objects to train on; None: all objects of models_info.json."""
-    min_visib_fract: float = 0.2
-    """Skip training instances less visible than this."""
-    bbox_key: Literal["bbox_visib", "bbox_obj"] = "bbox_visib"
-    """Box the zoom-in is built from (bbox_visib: what a detector sees)."""
-    num_workers: int = field(default=1, metadata={"min": 0})
-    """DataLoader worker processes (0: load in the main process; workers are spawned)."""
-    image_cache_mb: float = field(default=2048.0, metadata={"min": 0.0})
-    """Decoded training images kept in memory by the data loader (MB, per worker; 0: decode every
-    time). A 640x480 image is 0.9 MB: the demo's 500 images fit in 460 MB."""
-    max_samples: int = field(default=0, metadata={"min": 0})
-    """Use only the first N training instances (0: all); for overfitting checks."""
-    online: bool = False
-    """Render every training crop on the fly in a fresh scene drawn from the dataset's
-    synth_config.yaml (mrpe_dr.synth.online; needs a `just synth` dataset); False: crops of the
-    offline split."""
-    online_spp: int = field(default=0, metadata={"min": 0})
-    """Online rendering: samples per pixel of a crop (0: the dataset's render.spp)."""
-    online_threads: int = field(default=0, metadata={"min": 0})
-    """Online rendering: Dr.Jit threads in the process that renders (0: Dr.Jit's default)."""
-
-
-@dataclass
-class AugConfig:
-    """Augmentations; each can be switched off for the ablations."""
-
-    occlusion: bool = True
-    """Occlusion augmentation: paste another batch sample's object over the query."""
-    occlusion_prob: float = field(default=0.5, metadata={"min": 0.0, "max": 1.0})
-    """Chance that a sample gets an occluder."""
-    dzi: bool = True
-    """Dynamic zoom-in: jitter the crop centre and scale."""
-    dzi_shift: float = 0.15
-    """Largest centre shift, fraction of the box size."""
-    dzi_scale: float = 0.15
-    """Largest relative change of the crop size."""
-    color: bool = True
-    """Colour jitter (brightness, contrast, gains, saturation, gamma)."""
-    color_strength: float = 1.0
-    """Colour jitter strength."""
-
-
-@dataclass
-class OptimConfig:
-    """AdamW with linear warm-up and cosine annealing (paper: lr 2e-4)."""
-
-    lr: float = 2e-4
-    """Peak learning rate."""
-    weight_decay: float = 1e-4
-    """AdamW weight decay."""
-    steps: int = field(default=3000, metadata={"min": 1})
-    """Training steps."""
-    batch_size: int = field(default=16, metadata={"min": 1})
-    """Samples per step and rank."""
-    warmup_steps: int = field(default=100, metadata={"min": 0})
-    """Linear warm-up steps."""
-    min_lr_ratio: float = 0.01
-    """Final learning rate of the cosine, relative to lr."""
-    grad_clip: float = 10.0
-    """Clip the gradient norm to this (0: off)."""
-    extractor_warmup: float = field(default=0.0, metadata={"min": 0.0, "max": 1.0})
-    """Share of training (of `steps`, or of the time budget) that trains the extractor alone on
-    the feature losses lambda (L_G + L_E + L_M) before the joint training; the pose heads are
-    not run then (cheaper steps). 0: joint training from the start (the paper)."""
-    time_budget_min: float = field(default=0.0, metadata={"min": 0.0})
-    """Train for this many minutes of step wall time (kept across resumes) and run the warm-up +
-    cosine schedule over that time instead of over `steps` (which stays an upper bound); 0: off.
-    For comparisons at equal wall-clock (bench/learning_speed.py)."""
-
-
-@dataclass
-class TrainConfig:
-    """`just train`."""
-
-    out: str = "runs/train"
-    """Output folder (config.yaml, log.jsonl, loss.png, last.pt)."""
-    data: DataConfig = field(default_factory=DataConfig)
-    """Training data."""
-    model: MRPEConfig = field(default_factory=MRPEConfig)
-    """The network (model.extractor.n_objects is set from the data)."""
-    loss: LossConfig = field(default_factory=LossConfig)
-    """Loss weights."""
-    aug: AugConfig = field(default_factory=AugConfig)
-    """Augmentations."""
-    optim: OptimConfig = field(default_factory=OptimConfig)
-    """Optimiser and schedule."""
-    seed: int = 0
-    """Seed of the initialisation, data order and augmentations."""
-    device: Literal["cpu", "cuda"] = "cpu"
-    """Torch device; cuda also selects Mitsuba's cuda_ad_rgb variant unless `variant` is set."""
-    variant: Literal["", Variant] = ""
-    """Mitsuba variant; empty: llvm_ad_rgb on cpu, cuda_ad_rgb on cuda."""
-    threads: int = field(default=0, metadata={"min": 0})
-    """torch.set_num_threads (0: torch's default)."""
-    sym_step: float = 0.05
-    """Discretisation step (rad) of continuous symmetries for the symmetric grid loss."""
-    log_every: int = field(default=10, metadata={"min": 1})
-    """Steps between log lines."""
-    ckpt_every: int = field(default=100, metadata={"min": 1})
-    """Steps between checkpoints."""
-    snapshot_every: int = field(default=0, metadata={"min": 0})
-    """Also keep the weights (no optimiser state) every this many steps as
-    <out>/snapshots/step_NNNNNN.pt, for learning curves (bench/learning_curve.py); 0: off."""
-    resume: bool = True
-    """Continue from <out>/last.pt when it exists."""
-    init_from: str = ""
-    """Start from the model weights of this checkpoint (optimiser and schedule fresh; a shared
-    extractor is expanded into the per-object parts of ``model.extractor.per_object``, each a copy
-    of the layers it replaces); ignored when resuming from <out>/last.pt. Empty: random init."""
-    progress: bool = True
-    """Show a progress bar."""
-
-
-RESUMABLE_KEYS = ("out", "resume", "progress", "threads", "device", "variant", "log_every",
-                  "ckpt_every", "snapshot_every", "optim.steps", "optim.time_budget_min",
-                  "data.num_workers", "data.image_cache_mb")
-"""Config keys that a resumed run may change (the rest is the run's identity, in run.json)."""
-
-
-EPOCH_SEED_STRIDE = 100003
-"""The data order of epoch ``e`` is the permutation seeded by ``seed * EPOCH_SEED_STRIDE + e``."""
-OCCLUSION_SEED_STRIDE = 1000003
-"""The occlusion paste of step ``s`` on rank ``r`` of ``world`` is seeded by
-``seed * OCCLUSION_SEED_STRIDE + s * world + r``."""
-
-
-class StepSampler(torch.utils.data.Sampler):
-    """Batches of ``(index, epoch)`` for steps ``start..steps-1``; rank ``r`` of ``world`` takes
-    its slice of each global batch. The permutation of an epoch is seeded by ``(seed, epoch)``."""
-
-    def __init__(self, n: int, batch: int, steps: int, start: int = 0, seed: int = 0,
-                 rank: int = 0, world: int = 1):
-        self.n, self.batch, self.steps, self.start = n, batch, steps, start
-        self.seed, self.rank, self.world = seed, rank, world
-        self.per_epoch = max(1, n // (batch * world))
-
-    def __len__(self) -> int:
-        return max(0, self.steps - self.start)
-
-    def __iter__(self):
-        perm, cur = None, -1
-        for s in range(self.start, self.steps):
-            epoch, b = divmod(s, self.per_epoch)
-            if epoch != cur:
-                g = torch.Generator().manual_seed(self.seed * EPOCH_SEED_STRIDE + epoch)
-                perm, cur = torch.randperm(self.n, generator=g), epoch
-            base = (b * self.world + self.rank) * self.batch
-            idx = perm[(base + torch.arange(self.batch)) % self.n]
-            yield [(int(i), epoch) for i in idx]
+__all__ = ["Trainer"]
 
 
 class _Timer:
@@ -252,27 +61,6 @@ class _Timer:
     def pop(self) -> dict[str, float]:
         out, self.t = self.t, {}
         return out
-
-
-def lr_factor(cfg: OptimConfig, step: int, time_frac: float | None = None) -> float:
-    """Learning rate / ``cfg.lr`` at ``step``: linear warm-up over ``warmup_steps``, then a cosine
-    from 1 to ``min_lr_ratio``; its progress is the step's share of ``steps - warmup_steps``, or,
-    when ``time_frac`` (the elapsed share of the time budget, in [0, 1]) is given, that share."""
-    if step < cfg.warmup_steps:
-        return (step + 1) / (cfg.warmup_steps + 1)
-    if time_frac is None:
-        p = min(1.0, (step - cfg.warmup_steps) / max(1, cfg.steps - cfg.warmup_steps))
-    else:
-        p = min(1.0, max(0.0, float(time_frac)))
-    return cfg.min_lr_ratio + (1 - cfg.min_lr_ratio) * 0.5 * (1 + math.cos(math.pi * p))
-
-
-def lr_lambda(cfg: OptimConfig):
-    """``step -> lr_factor(cfg, step)`` for ``LambdaLR`` (the step-based schedule)."""
-    return lambda step: lr_factor(cfg, step)
-
-
-# ----------------------------------------------------------------------------------------------
 
 
 class Trainer:
@@ -320,11 +108,11 @@ class Trainer:
         self.refs_dir = cfg.data.refs or str(root / "refs")
         self.colors = None
         if cfg.model.extractor.feature == "rgb":
-            from .render.colors import SurfaceColors
+            from ..render.colors import SurfaceColors
 
             self.colors = SurfaceColors.from_dataset(root, self.obj_ids)
         self.refs = reference_bank(self.refs_dir, self.obj_ids, self.colors).to(self.device)
-        from .render import FeatureRenderer
+        from ..render import FeatureRenderer
 
         self.renderer = FeatureRenderer(load_meshes(root, self.obj_ids), variant=self._variant())
 
@@ -345,7 +133,7 @@ class Trainer:
         if cfg.data.max_samples:
             raise ConfigError("key 'data.max_samples': online rendering has no fixed training "
                               "instances to keep (set data.online=false or max_samples=0)")
-        from .synth.online import OnlineCropDataset
+        from ..synth.online import OnlineCropDataset
 
         return OnlineCropDataset(
             root, self.obj_ids, input_size=cfg.model.extractor.input_size,
@@ -440,8 +228,8 @@ class Trainer:
         for g in self.opt.param_groups:  # the rate of the next step, as the loop would set it
             g["lr"] = g["initial_lr"] * lr_factor(self.cfg.optim, self.step, self.time_frac())
         log = self.out / "log.jsonl"
-        if row.get("step") == self.step and _last_logged_step(log) < self.step:
-            _append_jsonl(log, row)
+        if row.get("step") == self.step and last_logged_step(log) < self.step:
+            append_jsonl(log, row)
         save_checkpoint(ck_path, self.state())
         print(f"train: interrupted at step {self.step}; wrote {ck_path}", file=sys.stderr,
               flush=True)
@@ -449,7 +237,7 @@ class Trainer:
     def init_weights(self, path) -> None:
         """``init_from``: the model weights of checkpoint ``path`` (same objects), a shared
         extractor expanded into this model's per-object parts (:func:`expand_shared_state`)."""
-        from .model.extractor import expand_shared_state
+        from ..model.extractor import expand_shared_state
 
         ck = load_checkpoint(path, map_location=self.device)
         if [int(o) for o in ck["obj_ids"]] != [int(o) for o in self.obj_ids]:
@@ -520,7 +308,7 @@ class Trainer:
         e = self.cfg.model.extractor
         if not e.feature.startswith("pe"):
             return {}
-        from .model.losses import per_frequency_l1
+        from ..model.losses import per_frequency_l1
 
         with torch.no_grad():
             G, G_gt, m = out["G"], target["G"], target["mask_visib"]
@@ -554,7 +342,7 @@ class Trainer:
         lc, e = self.cfg.loss, self.cfg.model.extractor
         if e.feature != "pe" or (lc.pe_freq_weights is None and lc.pe_curriculum <= 0):
             return None
-        from .model.losses import pe_channel_weights, pe_frequency_weights
+        from ..model.losses import pe_channel_weights, pe_frequency_weights
 
         return pe_channel_weights(pe_frequency_weights(e.n_freqs, self.progress(), lc.pe_curriculum,
                                                        lc.pe_freq_weights))
@@ -657,7 +445,7 @@ class Trainer:
             self.init_weights(cfg.init_from)
         if main_rank:
             save_resolved(cfg, self.out)
-            _truncate_log(self.out / "log.jsonl", self.step)
+            truncate_log(self.out / "log.jsonl", self.step)
 
     def _progress_bar(self):
         """A tqdm bar over the steps, or over the time budget's seconds."""
@@ -699,90 +487,10 @@ class Trainer:
                             ref=f"{last['pose_refined']:.3f}", s_step=f"{last['s_per_step']:.2f}")
         done = self.finished()
         if self.step % cfg.log_every == 0 or done:
-            _append_jsonl(self.out / "log.jsonl", last)
+            append_jsonl(self.out / "log.jsonl", last)
         if self.step % cfg.ckpt_every == 0 or done:
             save_checkpoint(ck_path, self.state())
-            _plot(self.out)
+            plot_log(self.out)
         if cfg.snapshot_every and self.step % cfg.snapshot_every == 0:
             save_checkpoint(self.out / "snapshots" / f"step_{self.step:06d}.pt",
                             self.state(weights_only=True))
-
-
-def _append_jsonl(path: Path, row: dict) -> None:
-    with open(path, "a") as f:
-        f.write(json.dumps(row) + "\n")
-        f.flush()
-        os.fsync(f.fileno())
-
-
-def _last_logged_step(path: Path) -> int:
-    """The step of the last line of ``log.jsonl`` (-1: no file or no readable line)."""
-    if not path.exists():
-        return -1
-    for line in reversed(path.read_text().splitlines()):
-        try:
-            return int(json.loads(line)["step"])
-        except (ValueError, KeyError, TypeError):
-            continue
-    return -1
-
-
-def _truncate_log(path: Path, step: int) -> None:
-    """Drop log lines past the checkpoint we resume from (they will be redone)."""
-    if not path.exists():
-        return
-    keep = []
-    for line in path.read_text().splitlines():
-        try:
-            if json.loads(line)["step"] <= step:
-                keep.append(line)
-        except (ValueError, KeyError):
-            continue
-    atomic_write_text(path, "".join(l + "\n" for l in keep))
-
-
-def _plot(out: Path) -> None:
-    from .viz import plot_curves, save_png
-
-    path = out / "log.jsonl"
-    if not path.exists():
-        return
-    rows = [json.loads(l) for l in path.read_text().splitlines() if l.strip()]
-    if len(rows) < 2:
-        return
-    keys = ["total", "feat", "pose_candidates", "pose_refined"]
-    series = {k: ([r["step"] for r in rows], [r[k] for r in rows]) for k in keys if k in rows[0]}
-    save_png(out / "loss.png", plot_curves(series, title=f"training loss ({out})"))
-
-
-def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m mrpe_dr.train", description=__doc__.split("\n\n")[0])
-    add_config_args(ap, TrainConfig, "configs/train.yaml")
-    args = ap.parse_args(argv)
-    from .checkpoint import CheckpointError
-    from .refs.render_refs import RefsError
-    from .synth.config import SynthError
-
-    trainer = None
-
-    def go():
-        nonlocal trainer
-        cfg = load_config(TrainConfig, args.config, args.overrides)
-        trainer = Trainer(cfg)
-        return trainer.run()
-
-    rc, last = cli_call(go, (ConfigError, bop.BopError, RefsError, CheckpointError,
-                             runs.RunError, SynthError), "train")
-    if rc:
-        return rc
-    cfg = trainer.cfg
-    if trainer.rank == 0:
-        print(json.dumps({k: v for k, v in last.items() if not k.startswith("t_")}))
-        print(f"checkpoint: {Path(cfg.out) / 'last.pt'}")
-    if trainer.distributed:
-        dist.destroy_process_group()
-    return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())
