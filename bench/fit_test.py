@@ -30,7 +30,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import platform
 import sys
 import time
 from pathlib import Path
@@ -47,18 +46,12 @@ from mrpe_dr.geometry.encoding import positional_encoding_image  # noqa: E402
 from mrpe_dr.model.extractor import ExtractorConfig, FeatureExtractor  # noqa: E402
 from mrpe_dr.model.losses import feature_losses, per_frequency_l1  # noqa: E402
 from mrpe_dr.render import FeatureRenderer  # noqa: E402
+from mrpe_dr.runs import cpu_name  # noqa: E402
 from mrpe_dr.data.meshes import load_meshes  # noqa: E402
 from mrpe_dr.train import OptimConfig, lr_factor  # noqa: E402
 
 N_FREQS = 5
 EVAL_PER_OBJECT = 64
-
-
-def cpu_name() -> str:
-    for line in Path("/proc/cpuinfo").read_text().splitlines() if Path("/proc/cpuinfo").exists() else []:
-        if line.startswith("model name"):
-            return line.split(":", 1)[1].strip()
-    return platform.processor() or "unknown"
 
 
 def choose_items(ds: QueryCropDataset, obj_ids: list[int], per_object: int) -> list[int]:

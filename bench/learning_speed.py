@@ -33,7 +33,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import shutil
 import sys
 import time
@@ -42,18 +41,9 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from mrpe_dr.runs import cpu_name  # noqa: E402  (re-exported for the other bench scripts)
+
 __all__ = ["group_recall", "summarise", "asymmetric_ids", "format_table", "main"]
-
-
-def cpu_name() -> str:
-    """The CPU model (``/proc/cpuinfo``'s model name), for the record beside every timing."""
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
 
 
 def asymmetric_ids(models_info: dict) -> list[int]:

@@ -24,7 +24,7 @@ from pathlib import Path
 
 __all__ = ["atomic_open", "atomic_write_bytes", "atomic_write_text", "atomic_write_json",
            "atomic_write_npz", "atomic_copy", "tmp_path_for", "stale_tmp_pid", "remove_stale_tmp",
-           "pid_alive"]
+           "pid_alive", "atomic_replace_dir"]
 
 _TMP = ".tmp"
 
@@ -87,6 +87,21 @@ def atomic_copy(src, dst) -> Path:
     with open(src, "rb") as fin, atomic_open(dst) as fout:
         shutil.copyfileobj(fin, fout)
     return Path(dst)
+
+
+def atomic_replace_dir(tmp, final) -> Path:
+    """Swap the finished folder ``tmp`` (a sibling of ``final``) in place of ``final``: the old
+    folder is renamed aside first and deleted after, so readers see either the old or the new
+    folder, never a mix; returns ``final``."""
+    tmp, final = Path(tmp), Path(final)
+    old = None
+    if final.exists():
+        old = final.with_name(f".{final.name}.old-{os.getpid()}-{tmp.name[-8:]}")
+        os.replace(final, old)
+    os.replace(tmp, final)
+    if old is not None:
+        shutil.rmtree(old, ignore_errors=True)
+    return final
 
 
 def stale_tmp_pid(name: str) -> int | None:

@@ -61,12 +61,12 @@ import torch
 
 from .geometry.camera import crop_box_from_bbox, crop_image, crop_intrinsics
 from .geometry.encoding import GATE_AMPLITUDE, normalization_params
+from .model.extractor import FEATURE_SIZE
 from .model.mrpe import decode_geometry
 
 __all__ = ["PoseEstimator", "solve_pnp", "FEATURE_SIZE", "STAGE_CROP", "STAGE_MULTI",
            "STAGE_EXTRACTOR", "STAGE_PNP", "iter_stage"]
 
-FEATURE_SIZE = 64
 STAGE_CROP = "crop"
 STAGE_MULTI = "extractor+multi_ref"
 STAGE_EXTRACTOR = "extractor"
@@ -261,11 +261,10 @@ class PoseEstimator:
         ``<dataset>/models/obj_XXXXXX.ply`` (or, for mesh-less references, the carved surfaces)
         and builds the renderer. Other keywords go to the constructor.
         """
-        import trimesh
-
         from .checkpoint import CheckpointError, build_model, check_objects, load_checkpoint
         from .data import bop
-        from .refs.render_refs import load_carved_meshes, load_refs, load_refs_meta
+        from .data.meshes import load_meshes
+        from .refs.store import load_carved_meshes, load_refs, load_refs_meta
         from .render import FeatureRenderer
 
         ck = load_checkpoint(ckpt_path)
@@ -283,10 +282,7 @@ class PoseEstimator:
         if mesh_less:
             meshes = load_carved_meshes(refs_dir, obj_ids)
         else:
-            meshes = {}
-            for o in obj_ids:
-                m = bop.load_model(dataset_root, o)
-                meshes[o] = trimesh.Trimesh(m["pts"], m["faces"], process=False)
+            meshes = load_meshes(dataset_root, obj_ids)
         # the coordinates of the references must be normalised like the renderer's
         for o in obj_ids:
             c, s = normalization_params(np.asarray(meshes[o].vertices))

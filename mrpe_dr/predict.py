@@ -353,14 +353,13 @@ def _eval_config(config: str | None, overrides: dict):
 def build_estimator(checkpoint: str, models: str, obj_ids, cfg, refs_dir: str | None = None):
     """The :class:`~mrpe_dr.pipeline.PoseEstimator` of ``checkpoint`` for the objects
     ``obj_ids`` of the models folder, built as ``mrpe_dr.eval``'s model mode builds it."""
+    from .eval.config import estimator_kwargs
     from .pipeline import PoseEstimator
 
     with _dataset_root(models) as root:
         return PoseEstimator.from_checkpoint(
-            checkpoint, root, refs_dir=refs_dir or cfg.refs_dir or None, device=cfg.device,
-            obj_ids=sorted({int(o) for o in obj_ids}), variant=cfg.variant, n_iters=cfg.n_iters,
-            crop_scale=cfg.crop_scale, method=cfg.method, pnp_reproj_px=cfg.pnp_reproj_px,
-            pnp_iterations=cfg.pnp_iterations, pnp_min_amplitude=cfg.pnp_min_amplitude)
+            checkpoint, root, refs_dir=refs_dir or cfg.refs_dir or None,
+            obj_ids=sorted({int(o) for o in obj_ids}), **estimator_kwargs(cfg))
 
 
 def _required(checkpoint, models, K_spec) -> tuple[str, str]:
@@ -613,7 +612,7 @@ def main(argv: list[str] | None = None) -> int:
     from .eval.config import EvalError
 
     try:
-        from .refs.render_refs import RefsError
+        from .refs.store import RefsError
     except ImportError:  # pragma: no cover
         RefsError = PredictError  # noqa: N806
     for k in ("n_iters", "threads"):

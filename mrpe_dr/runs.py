@@ -29,6 +29,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import platform
 from pathlib import Path
 from typing import Iterable
 
@@ -36,7 +37,7 @@ from .fsio import atomic_write_text, pid_alive
 
 __all__ = ["RunError", "RunLock", "file_sha256", "files_digest", "dataset_digest",
            "read_identity", "write_identity", "check_identity", "claim_folder", "IDENTITY_FILE",
-           "check_writable_dir", "check_device", "check_variant", "cli_call"]
+           "check_writable_dir", "check_device", "check_variant", "cli_call", "cpu_name"]
 
 IDENTITY_FILE = "run.json"
 MARKERS = {"train": ("last.pt", "log.jsonl"), "eval": ("progress.jsonl", "metrics.json"),
@@ -45,6 +46,19 @@ MARKERS = {"train": ("last.pt", "log.jsonl"), "eval": ("progress.jsonl", "metric
 
 class RunError(ValueError):
     """An output folder cannot be used for this run (the message says why and what to do)."""
+
+
+def cpu_name() -> str:
+    """The CPU model for the record beside every timing: ``/proc/cpuinfo``'s model name (else
+    ``platform.processor()``)."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine() or "unknown"
 
 
 # ----------------------------------------------------------------------------------------------

@@ -57,3 +57,22 @@ def test_remove_stale_tmp_keeps_live_writers_and_other_files(tmp_path):
     assert fsio.remove_stale_tmp(tmp_path, recursive=True) == 1
     assert {n for n in files if (tmp_path / n).exists()} == {n for n, kept in files.items() if kept}
     assert fsio.remove_stale_tmp(tmp_path / "missing") == 0
+
+
+def test_atomic_replace_dir_swaps_the_whole_folder(tmp_path):
+    final = tmp_path / "models"
+    final.mkdir()
+    (final / "old.ply").write_text("old")
+    tmp = tmp_path / ".models.tmp-abcdefgh"
+    tmp.mkdir()
+    (tmp / "new.ply").write_text("new")
+    assert fsio.atomic_replace_dir(tmp, final) == final
+    assert sorted(p.name for p in final.iterdir()) == ["new.ply"]   # nothing of the old folder
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["models"]  # neither tmp nor the old one
+    tmp2 = tmp_path / ".models.tmp-ijklmnop"                          # and onto a missing folder
+    tmp2.mkdir()
+    (tmp2 / "x").write_text("x")
+    import shutil
+    shutil.rmtree(final)
+    fsio.atomic_replace_dir(tmp2, final)
+    assert (final / "x").read_text() == "x" and not tmp2.exists()

@@ -39,7 +39,7 @@ def main(argv: list[str] | None = None) -> int:
     add_config_args(parser, EvalConfig, default_config=default_config())
     args = parser.parse_args(argv)
     try:
-        from ..refs.render_refs import RefsError
+        from ..refs.store import RefsError
     except ImportError:  # pragma: no cover
         RefsError = EvalError  # noqa: N806
     t0 = time.time()

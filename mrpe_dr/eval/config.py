@@ -92,6 +92,18 @@ class EvalConfig:
                              "to run the model, or a results CSV to score")
 
 
+ESTIMATOR_KEYS = ("device", "variant", "n_iters", "crop_scale", "method", "pnp_reproj_px",
+                  "pnp_iterations", "pnp_min_amplitude")
+"""The keys of :class:`EvalConfig` that configure the estimator itself (the rest say what to run
+it on and what to write); ``mrpe_dr.predict`` uses them too, so it gives eval's poses."""
+
+
+def estimator_kwargs(cfg: EvalConfig) -> dict:
+    """The keyword arguments of :meth:`mrpe_dr.pipeline.PoseEstimator.from_checkpoint` that come
+    from the config (:data:`ESTIMATOR_KEYS`)."""
+    return {k: getattr(cfg, k) for k in ESTIMATOR_KEYS}
+
+
 DESCRIPTION = """\
 Pose estimation on a BOP test split with MRPE, BOP results CSV, metrics, timings, overlays.
 

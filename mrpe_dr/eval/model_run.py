@@ -12,7 +12,7 @@ import numpy as np
 
 from ..config import save_resolved
 from ..data import bop
-from .config import EvalConfig, EvalError
+from .config import EvalConfig, EvalError, estimator_kwargs
 from .data import _im_targets, gt_boxes, select_detections
 
 
@@ -187,10 +187,8 @@ def _estimator(cfg: EvalConfig, split: dict):
     from ..pipeline import PoseEstimator, iter_stage
 
     est = PoseEstimator.from_checkpoint(
-        cfg.checkpoint, cfg.dataset, refs_dir=cfg.refs_dir or None, device=cfg.device,
-        obj_ids=split["obj_ids"], variant=cfg.variant, n_iters=cfg.n_iters,
-        crop_scale=cfg.crop_scale, method=cfg.method, pnp_reproj_px=cfg.pnp_reproj_px,
-        pnp_iterations=cfg.pnp_iterations, pnp_min_amplitude=cfg.pnp_min_amplitude)
+        cfg.checkpoint, cfg.dataset, refs_dir=cfg.refs_dir or None, obj_ids=split["obj_ids"],
+        **estimator_kwargs(cfg))
     stage_names = (["medoid"] + [iter_stage(k) for k in range(1, cfg.n_iters + 1)]
                    if cfg.method == "mrpe" else [])
     return est, stage_names

@@ -1,8 +1,9 @@
 """Offline references of MRPE: FPS selection of training samples, rendered features, mesh-less
 carving. ``python -m mrpe_dr.refs --help`` (``just render-refs``) makes them.
 
-Modules: :mod:`.render_refs` (``RefsConfig``, ``build_references``, ``load_refs``: the file
-format and the renders), :mod:`.fps` (farthest point sampling over the training rotations),
+Modules: :mod:`.render_refs` (``RefsConfig``, ``build_references``: the selection and the
+renders), :mod:`.store` (the file format and its readers ``load_refs``, ``load_refs_meta``,
+``load_carved_meshes``), :mod:`.fps` (farthest point sampling over the training rotations),
 :mod:`.carve` (visual-hull carving for the mesh-less setting), :mod:`.bank` (a references folder
 as the model's ``ReferenceBank``). Import names from their module: the package re-exports
 nothing and importing it loads no submodule.

@@ -10,7 +10,7 @@ def reference_bank(refs_dir, obj_ids, colors=None):
     """A :class:`~mrpe_dr.model.ReferenceBank` from a `render-refs` folder (with the surface
     colours of ``colors``, a :class:`~mrpe_dr.render.SurfaceColors`, for feature 'rgb')."""
     from ..model.mrpe import ReferenceBank
-    from .render_refs import load_refs
+    from .store import load_refs
 
     refs = load_refs(refs_dir, [int(o) for o in obj_ids])
     per = {}

@@ -20,22 +20,7 @@ of their rotations (:mod:`mrpe_dr.refs.fps`); for each reference ``r`` we store
   differ by a pixel along the boundary, and in the mesh-less setting the carved hull is larger
   than the object).
 
-Files, under the output folder ``out``:
-
-* ``refs/obj_XXXXXX.npz``: ``R`` (M,3,3), ``t`` (M,3) metres, ``K`` (M,3,3) of the 64x64 crop,
-  ``image`` (M,3,64,64) float32 in [0,1], ``coords`` (M,3,64,64) float32, ``mask_modal`` and
-  ``mask_amodal`` (M,1,64,64) bool, ``source`` (M,3) int64 ``(scene_id, im_id, gt_idx)``,
-  ``crop_box`` (M,4) the crop boxes in the full images, ``norm_center`` (3,) and ``norm_scale``
-  () of the coordinate normalisation (metres), ``fingerprint`` (the hash of the inputs, below);
-* ``refs/obj_XXXXXX.png``: contact sheet, one row per reference: image, ``sin(2^0 pi p)`` and
-  ``sin(2^(N-1) pi p)`` of the three coordinates shown as RGB, modal and amodal mask;
-* ``refs/obj_XXXXXX_carved.ply`` (mesh-less only): the carved surface (BOP ply, mm) that
-  replaces the model: the training code must render the object's coordinates (targets and
-  ``F_m``) from it, and its ``norm_center/norm_scale`` define the normalised coordinates;
-* ``refs.json``: ``N`` (PE frequencies), ``M``, ``dataset``, ``split``, ``mesh_less``, the resolved
-  config and, per object, its files, its input fingerprint and the inputs (path, size, mtime,
-  sha256 of each file read: model or models_info, images, masks);
-* ``config.yaml``: the resolved config.
+Files, under the output folder ``out``: see :mod:`mrpe_dr.refs.store`, which reads them.
 
 Up-to-date check: an object is skipped when ``refs.json`` holds its fingerprint (sha256 of the
 format version, the config keys that change the result, the object's annotations in the split and
@@ -74,9 +59,12 @@ from ..data import bop
 from ..fsio import atomic_write_json, atomic_write_npz, remove_stale_tmp
 from ..geometry.camera import crop_box_from_bbox, crop_image, crop_intrinsics
 from ..geometry.encoding import positional_encoding_image
+from ..runs import file_sha256
 from ..viz import save_png
 from . import carve as carve_mod
 from .fps import eligible_mask, select_references
+from .store import (RefsError, carved_mesh_path, contact_sheet_path, load_carved_meshes, load_refs,
+                    load_refs_meta, refs_npz_path)
 
 __all__ = ["RefsConfig", "RefsError", "FORMAT_VERSION", "build_references", "load_refs",
            "load_refs_meta", "load_carved_meshes", "refs_npz_path", "contact_sheet_path",
@@ -85,10 +73,6 @@ __all__ = ["RefsConfig", "RefsError", "FORMAT_VERSION", "build_references", "loa
 
 FORMAT_VERSION = 1
 """Bump when the content of the stored references changes for the same inputs."""
-
-
-class RefsError(ValueError):
-    """References cannot be made or loaded (too few samples, missing or inconsistent files)."""
 
 
 @dataclass
@@ -171,18 +155,6 @@ def default_out_dir(cfg: RefsConfig) -> Path:
     return Path("runs") / "refs" / f"{name}_{cfg.split}_M{cfg.num_refs}{'_meshless' if cfg.mesh_less else ''}"
 
 
-def refs_npz_path(out_dir, obj_id: int) -> Path:
-    return Path(out_dir) / "refs" / f"obj_{int(obj_id):06d}.npz"
-
-
-def contact_sheet_path(out_dir, obj_id: int) -> Path:
-    return Path(out_dir) / "refs" / f"obj_{int(obj_id):06d}.png"
-
-
-def carved_mesh_path(out_dir, obj_id: int) -> Path:
-    return Path(out_dir) / "refs" / f"obj_{int(obj_id):06d}_carved.ply"
-
-
 # ---------------------------------------------------------------------------------------------
 # small helpers: image size from the header, hashing
 # ---------------------------------------------------------------------------------------------
@@ -201,13 +173,10 @@ def _file_record(path, cache: dict) -> dict:
         return cache[p]
     try:
         st = os.stat(p)
-        h = hashlib.sha256()
-        with open(p, "rb") as f:
-            for chunk in iter(lambda: f.read(1 << 20), b""):
-                h.update(chunk)
+        sha256 = file_sha256(p)
     except OSError as e:
         raise bop.BopError(f"cannot read input file: {e}", p) from e
-    rec = {"path": p, "size": st.st_size, "mtime": st.st_mtime, "sha256": h.hexdigest()}
+    rec = {"path": p, "size": st.st_size, "mtime": st.st_mtime, "sha256": sha256}
     cache[p] = rec
     return rec
 
@@ -658,99 +627,3 @@ def _build_references(cfg: RefsConfig, stack) -> dict:
     atomic_write_json(meta_path, meta)
     save_resolved(cfg, out, "config.yaml")
     return summary
-
-
-# ---------------------------------------------------------------------------------------------
-# loading
-# ---------------------------------------------------------------------------------------------
-
-_ARRAYS = {"R": 3, "t": 2, "K": 3, "image": 4, "coords": 4, "mask_modal": 4, "mask_amodal": 4,
-           "source": 2}
-
-
-def load_refs_meta(out_dir) -> dict:
-    """The ``refs.json`` of a references folder (RefsError when missing or malformed)."""
-    p = Path(out_dir) / "refs.json"
-    if not p.is_file():
-        raise RefsError(f"no references in {out_dir}: {p} does not exist (run `just render-refs`)")
-    try:
-        meta = json.loads(p.read_text())
-    except ValueError as e:
-        raise RefsError(f"{p}: not valid JSON: {e}") from e
-    if not isinstance(meta, dict) or not isinstance(meta.get("objects"), dict):
-        raise RefsError(f"{p}: expected an object with an 'objects' mapping")
-    return meta
-
-
-def load_refs(out_dir, obj_ids=None) -> dict[int, dict[str, torch.Tensor]]:
-    """References for the model: ``{obj_id: {name: tensor}}``.
-
-    Per object: ``R`` (M,3,3), ``t`` (M,3) m, ``K`` (M,3,3), ``image`` (M,3,S,S), ``coords``
-    (M,3,S,S), ``mask_modal`` / ``mask_visib`` and ``mask_amodal`` / ``mask`` (M,1,S,S) (both
-    names, the second ones are what :meth:`mrpe_dr.model.mrpe.ReferenceBank.from_objects` takes),
-    ``crop_box`` (M,4), ``norm_center`` (3,), ``norm_scale`` () float32, and ``source`` (M,3)
-    int64. ``obj_ids``: a subset (default: all objects in ``refs.json``).
-    """
-    out_dir = Path(out_dir)
-    meta = load_refs_meta(out_dir)
-    objs = meta["objects"]
-    ids = sorted(int(k) for k in objs) if obj_ids is None else [int(o) for o in obj_ids]
-    res = {}
-    for o in ids:
-        e = objs.get(str(o))
-        if e is None:
-            raise RefsError(f"object {o} has no references in {out_dir / 'refs.json'} "
-                            f"(objects: {sorted(int(k) for k in objs)})")
-        p = out_dir / e["file"]
-        if not p.is_file():
-            raise RefsError(f"object {o}: reference file {p} is missing")
-        try:
-            with np.load(p) as z:
-                arrs = {k: z[k] for k in z.files}
-        except Exception as ex:  # noqa: BLE001
-            raise RefsError(f"object {o}: cannot read {p}: {ex}") from ex
-        for k, nd in _ARRAYS.items():
-            if k not in arrs:
-                raise RefsError(f"{p}: missing array '{k}'")
-            if arrs[k].ndim != nd or arrs[k].shape[0] != int(meta.get("M", arrs[k].shape[0])):
-                raise RefsError(f"{p}: array '{k}' has shape {arrs[k].shape}, expected {nd} dims "
-                                f"with M={meta.get('M')} first")
-        if "fingerprint" in arrs and str(arrs["fingerprint"]) != e.get("fingerprint"):
-            raise RefsError(f"{p} does not match {out_dir / 'refs.json'} (fingerprints differ): "
-                            f"rerun `just render-refs`")
-        d = {k: torch.from_numpy(np.asarray(arrs[k], np.float32)) for k in
-             ("R", "t", "K", "image", "coords", "crop_box", "norm_center", "norm_scale") if k in arrs}
-        d["mask_modal"] = torch.from_numpy(arrs["mask_modal"].astype(np.float32))
-        d["mask_amodal"] = torch.from_numpy(arrs["mask_amodal"].astype(np.float32))
-        d["mask_visib"] = d["mask_modal"]
-        d["mask"] = d["mask_amodal"]
-        d["source"] = torch.from_numpy(arrs["source"].astype(np.int64))
-        res[o] = d
-    return res
-
-
-def load_carved_meshes(out_dir, obj_ids=None) -> dict:
-    """Mesh-less references: ``{obj_id: trimesh.Trimesh (metres)}`` of the carved surfaces (to
-    build the FeatureRenderer of training / evaluation). RefsError for a mesh-based folder."""
-
-    out_dir = Path(out_dir)
-    meta = load_refs_meta(out_dir)
-    if not meta.get("mesh_less"):
-        raise RefsError(f"{out_dir / 'refs.json'}: these references were rendered from the meshes "
-                        f"(mesh_less: false); there are no carved surfaces")
-    objs = meta["objects"]
-    ids = sorted(int(k) for k in objs) if obj_ids is None else [int(o) for o in obj_ids]
-    res = {}
-    for o in ids:
-        e = objs.get(str(o))
-        if e is None or not e.get("mesh"):
-            raise RefsError(f"object {o} has no carved surface in {out_dir / 'refs.json'}")
-        p = out_dir / e["mesh"]
-        if not p.is_file():
-            raise RefsError(f"object {o}: carved surface {p} is missing (rerun `just render-refs`)")
-        if e.get("mesh_sha256") and _file_record(p, {})["sha256"] != e["mesh_sha256"]:
-            raise RefsError(f"{p} does not match {out_dir / 'refs.json'} (hash differs): rerun "
-                            f"`just render-refs`")
-        d = bop.read_ply(p)
-        res[o] = trimesh.Trimesh(d["pts"], d["faces"], process=False)
-    return res

@@ -302,7 +302,7 @@ def import_meshes(specs: Iterable[MeshSpec], out_dir) -> Path:
     vertex colours, ``models_info.json`` with diameter, bbox and the given symmetries); returns
     the ``models`` folder. All specs are checked before anything is written; a duplicate
     ``obj_id`` is an error naming both files."""
-    from .procedural import write_models_dir
+    from ..data.bop.models import write_models_dir
 
     specs = list(specs)
     if not specs:

@@ -57,14 +57,13 @@ from __future__ import annotations
 import colorsys
 import dataclasses
 import math
-import os
-import shutil
-import tempfile
 from pathlib import Path
 from typing import Mapping
 
 import numpy as np
 import trimesh
+
+from ..data.bop.models import write_models_dir
 
 __all__ = ["ProceduralObject", "OBJECT_NAMES", "procedural_objects", "export_models",
            "sdf_to_mesh", "write_models_dir"]
@@ -566,76 +565,11 @@ def procedural_objects(seed: int = 0, obj_ids=None) -> dict[int, ProceduralObjec
 # export to a BOP models/ folder
 # ----------------------------------------------------------------------------------------------
 
-def _sym_to_metres(disc, cont, where: str):
-    """BOP-form symmetries (mm) -> the metre form :func:`compute_model_info` takes."""
-    d_out = []
-    for i, T in enumerate(disc or []):
-        m = np.asarray(T, np.float64)
-        if m.size != 16:
-            raise ValueError(f"{where}: field 'symmetries_discrete[{i}]': expected a 4x4 matrix "
-                             f"or 16 numbers, got shape {m.shape}")
-        m = m.reshape(4, 4).copy()
-        if not np.allclose(m[3], [0, 0, 0, 1]) or not np.allclose(m[:3, :3] @ m[:3, :3].T,
-                                                                   np.eye(3), atol=1e-4):
-            raise ValueError(f"{where}: field 'symmetries_discrete[{i}]': not a rigid transform "
-                             f"(rotation part must be orthonormal, last row 0 0 0 1)")
-        m[:3, 3] /= 1000.0
-        d_out.append(m)
-    c_out = []
-    for i, c in enumerate(cont or []):
-        if not isinstance(c, Mapping) or "axis" not in c:
-            raise ValueError(f"{where}: field 'symmetries_continuous[{i}]': expected "
-                             f"{{'axis': [3], 'offset': [3] mm}}, got {c!r}")
-        axis = np.asarray(c["axis"], np.float64).reshape(-1)
-        off = np.asarray(c.get("offset", (0.0, 0.0, 0.0)), np.float64).reshape(-1)
-        if axis.size != 3 or off.size != 3 or np.linalg.norm(axis) == 0:
-            raise ValueError(f"{where}: field 'symmetries_continuous[{i}]': axis must be a "
-                             f"non-zero 3-vector and offset a 3-vector (mm)")
-        c_out.append({"axis": axis.tolist(), "offset": (off / 1000.0).tolist()})
-    return d_out, c_out
-
-
 def _vertex_colours(mesh: trimesh.Trimesh):
     vis = mesh.visual
     if getattr(vis, "kind", None) == "vertex":
         return np.asarray(vis.vertex_colors)[:, :3]
     return None
-
-
-def _commit_models_dir(tmp: Path, final: Path) -> None:
-    """Swap the finished temporary folder in place of ``final`` (rename; the old one is moved
-    aside first and deleted after, so readers see either the old or the new folder)."""
-    old = None
-    if final.exists():
-        old = final.with_name(f".{final.name}.old-{os.getpid()}-{tmp.name[-8:]}")
-        os.replace(final, old)
-    os.replace(tmp, final)
-    if old is not None:
-        shutil.rmtree(old, ignore_errors=True)
-
-
-def write_models_dir(entries, out_dir, where: str) -> Path:
-    """Shared writer: ``entries`` is a list of ``(obj_id, vertices_m, faces, normals, colours,
-    disc_mm, cont_mm)``; writes ``out_dir/models`` atomically and returns that path."""
-    from ..data import bop
-
-    out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    final = out_dir / "models"
-    tmp = Path(tempfile.mkdtemp(prefix=".models.tmp-", dir=out_dir))
-    try:
-        infos = {}
-        for oid, verts, faces, normals, colours, disc, cont in entries:
-            d_m, c_m = _sym_to_metres(disc, cont, f"{where}: obj_id {oid}")
-            bop.write_ply(tmp / f"obj_{oid:06d}.ply", verts, faces, normals=normals,
-                          colors=colours)
-            infos[oid] = bop.compute_model_info(verts, d_m, c_m)
-        bop.save_models_info(tmp / "models_info.json", infos)
-        _commit_models_dir(tmp, final)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
-    return final
 
 
 def export_models(objects: Mapping, out_dir, symmetries: Mapping | None = None) -> Path:

@@ -57,7 +57,7 @@ def main(argv=None) -> int:
     add_config_args(ap, TrainConfig, "configs/train.yaml")
     args = ap.parse_args(argv)
     from ..checkpoint import CheckpointError
-    from ..refs.render_refs import RefsError
+    from ..refs.store import RefsError
     from ..synth.config import SynthError
 
     trainer = None

@@ -27,7 +27,6 @@ import argparse
 import hashlib
 import io
 import json
-import platform
 import shlex
 import subprocess
 import sys
@@ -35,6 +34,8 @@ from pathlib import Path
 
 import numpy as np
 import torch
+
+from ..runs import cpu_name
 
 __all__ = ["ship", "main", "cpu_name", "git_commit", "pack_refs", "ShipError", "DTYPES"]
 
@@ -44,18 +45,6 @@ MAX_MB = 40.0
 
 class ShipError(ValueError):
     """The checkpoint cannot be shipped (message says why)."""
-
-
-def cpu_name() -> str:
-    """``/proc/cpuinfo``'s model name (else ``platform.processor()``)."""
-    try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                if line.startswith("model name"):
-                    return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine() or "unknown"
 
 
 def git_commit(cwd=None) -> str | None:
@@ -78,7 +67,7 @@ def pack_refs(refs_dir, obj_ids) -> dict:
     """The references folder ``refs_dir`` (``refs.json`` + npz per object) as
     ``{"meta_json": str, "objects": {obj_id: {name: tensor}}}``, loadable with
     ``weights_only=True``; :func:`mrpe_dr.weights.write_refs` writes it back."""
-    from ..refs.render_refs import load_refs_meta
+    from ..refs.store import load_refs_meta
 
     refs_dir = Path(refs_dir)
     meta = load_refs_meta(refs_dir)
@@ -209,7 +198,7 @@ def main(argv=None) -> int:
     ap.add_argument("--max-mb", type=float, default=MAX_MB)
     a = ap.parse_args(argv)
     from ..checkpoint import CheckpointError
-    from ..refs.render_refs import RefsError
+    from ..refs.store import RefsError
 
     cmd = shlex.join([sys.executable, "-m", "mrpe_dr.weights.ship",
                       *(argv if argv is not None else sys.argv[1:])])

@@ -60,7 +60,7 @@ from .files import MM_PER_M  # noqa: F401  (not in __all__, importable as before
 from .images import load_depth, load_image, load_mask, save_depth, save_image, save_mask
 from .index import load_split_index
 from .models import (compute_model_info, load_model, load_models_info, read_ply, save_models_info,
-                     write_ply)
+                     write_models_dir, write_ply)
 from .paths import (camera_path, depth_path, list_scenes, mask_path, mask_visib_path, model_path,
                     models_dir, models_info_path, rgb_path, scene_camera_path, scene_dir,
                     scene_gt_info_path, scene_gt_path, split_dir, test_targets_path)
@@ -74,7 +74,7 @@ __all__ = [
     "BopError",
     # ply / models
     "read_ply", "write_ply", "compute_model_info", "load_models_info", "save_models_info",
-    "get_symmetry_transformations", "load_model",
+    "get_symmetry_transformations", "load_model", "write_models_dir",
     # per-scene json
     "load_scene_camera", "save_scene_camera", "load_scene_gt", "save_scene_gt",
     "load_scene_gt_info", "save_scene_gt_info",

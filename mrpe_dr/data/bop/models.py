@@ -1,16 +1,19 @@
 """Object models: BOP model PLY files (read / write, mm on disk, metres in memory),
-:func:`load_model`, and ``models_info.json`` (:func:`compute_model_info`, load / save, in BOP mm
-form)."""
+:func:`load_model`, ``models_info.json`` (:func:`compute_model_info`, load / save, in BOP mm
+form) and a whole ``models/`` folder written at once (:func:`write_models_dir`)."""
 
 from __future__ import annotations
 
 import math
 import os
+import shutil
+import tempfile
+from pathlib import Path
 from typing import Mapping
 
 import numpy as np
 
-from ...fsio import atomic_write_bytes
+from ...fsio import atomic_replace_dir, atomic_write_bytes
 from .errors import BopError, _arr_out, _fail, checked_number, checked_vector, required_field
 from .files import (MM_PER_M, _int_keys, _json_value, _read_bytes, _save_json,
                     load_json)
@@ -435,3 +438,59 @@ def save_models_info(path, infos: Mapping[int, Mapping]) -> None:
         oid = checked_number(k, path, "", "obj_id", integer=True)
         out[oid] = _json_value(_validate_model_info(_json_value(dict(v)), path, f"obj_id {oid}"))
     _save_json(path, out)
+
+
+# ----------------------------------------------------------------------------------------------
+# a whole models/ folder
+# ----------------------------------------------------------------------------------------------
+
+def _sym_to_metres(disc, cont, where: str):
+    """BOP-form symmetries (mm) -> the metre form :func:`compute_model_info` takes."""
+    d_out = []
+    for i, T in enumerate(disc or []):
+        m = np.asarray(T, np.float64)
+        if m.size != 16:
+            raise ValueError(f"{where}: field 'symmetries_discrete[{i}]': expected a 4x4 matrix "
+                             f"or 16 numbers, got shape {m.shape}")
+        m = m.reshape(4, 4).copy()
+        if not np.allclose(m[3], [0, 0, 0, 1]) or not np.allclose(m[:3, :3] @ m[:3, :3].T,
+                                                                   np.eye(3), atol=1e-4):
+            raise ValueError(f"{where}: field 'symmetries_discrete[{i}]': not a rigid transform "
+                             f"(rotation part must be orthonormal, last row 0 0 0 1)")
+        m[:3, 3] /= 1000.0
+        d_out.append(m)
+    c_out = []
+    for i, c in enumerate(cont or []):
+        if not isinstance(c, Mapping) or "axis" not in c:
+            raise ValueError(f"{where}: field 'symmetries_continuous[{i}]': expected "
+                             f"{{'axis': [3], 'offset': [3] mm}}, got {c!r}")
+        axis = np.asarray(c["axis"], np.float64).reshape(-1)
+        off = np.asarray(c.get("offset", (0.0, 0.0, 0.0)), np.float64).reshape(-1)
+        if axis.size != 3 or off.size != 3 or np.linalg.norm(axis) == 0:
+            raise ValueError(f"{where}: field 'symmetries_continuous[{i}]': axis must be a "
+                             f"non-zero 3-vector and offset a 3-vector (mm)")
+        c_out.append({"axis": axis.tolist(), "offset": (off / 1000.0).tolist()})
+    return d_out, c_out
+
+
+def write_models_dir(entries, out_dir, where: str) -> Path:
+    """A BOP ``models/`` folder from meshes in memory (the writer of ``synth``'s procedural objects
+    and imported meshes): ``entries`` is a list of ``(obj_id, vertices_m, faces, normals, colours,
+    disc_mm, cont_mm)``; writes ``out_dir/models`` atomically and returns that path."""
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    final = out_dir / "models"
+    tmp = Path(tempfile.mkdtemp(prefix=".models.tmp-", dir=out_dir))
+    try:
+        infos = {}
+        for oid, verts, faces, normals, colours, disc, cont in entries:
+            d_m, c_m = _sym_to_metres(disc, cont, f"{where}: obj_id {oid}")
+            write_ply(tmp / f"obj_{oid:06d}.ply", verts, faces, normals=normals,
+                          colors=colours)
+            infos[oid] = compute_model_info(verts, d_m, c_m)
+        save_models_info(tmp / "models_info.json", infos)
+        atomic_replace_dir(tmp, final)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return final
