@@ -11,6 +11,7 @@ model:
     backbone: resnet        # narrow CPU encoder at 128x128 (features 64x64)
     input_size: 128
     n_freqs: 5
+    per_object: tail        # own 64x64 decoder end per object (issue 28); none: paper's shared one
   n_iters_train: 2
   n_iters_test: 4
   precision: auto           # bf16 autocast where the CPU has AMX / AVX-512 BF16 (~1.8x), else fp32

@@ -157,7 +157,8 @@ class ExtractorConfig:
     object its own copy of the two 64x64 decoder convs, their skip and the output layer, SurfEmb-
     style), 'decoder' (its own decoder on a shared encoder), 'extractor' (its own extractor). A
     batch runs each object's part on that object's rows: FLOPs per sample stay those of one
-    network; parameters of the part x n_objects."""
+    network; parameters of the part x n_objects. The CPU configs (configs/train.yaml, demo, bench)
+    set 'tail' (issue 28, docs/results.md)."""
     pretrained_path: str | None = None
     """Local ImageNet state dict for the encoder (torchvision names or official ConvNeXt)."""
 
