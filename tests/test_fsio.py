@@ -1,6 +1,7 @@
 """mrpe_dr.fsio: a failed write leaves the old file, stale temporaries of dead writers go."""
 
 import os
+import shutil
 
 import numpy as np
 import pytest
@@ -72,7 +73,6 @@ def test_atomic_replace_dir_swaps_the_whole_folder(tmp_path):
     tmp2 = tmp_path / ".models.tmp-ijklmnop"                          # and onto a missing folder
     tmp2.mkdir()
     (tmp2 / "x").write_text("x")
-    import shutil
     shutil.rmtree(final)
     fsio.atomic_replace_dir(tmp2, final)
     assert (final / "x").read_text() == "x" and not tmp2.exists()

@@ -7,7 +7,8 @@ Files, under the output folder ``out``:
   ``image`` (M,3,64,64) float32 in [0,1], ``coords`` (M,3,64,64) float32, ``mask_modal`` and
   ``mask_amodal`` (M,1,64,64) bool, ``source`` (M,3) int64 ``(scene_id, im_id, gt_idx)``,
   ``crop_box`` (M,4) the crop boxes in the full images, ``norm_center`` (3,) and ``norm_scale``
-  () of the coordinate normalisation (metres), ``fingerprint`` (the hash of the inputs: :mod:`~mrpe_dr.refs.render_refs`);
+  () of the coordinate normalisation (metres), ``fingerprint`` (the hash of the inputs,
+  :mod:`~mrpe_dr.refs.render_refs`);
 * ``refs/obj_XXXXXX.png``: contact sheet, one row per reference: image, ``sin(2^0 pi p)`` and
   ``sin(2^(N-1) pi p)`` of the three coordinates shown as RGB, modal and amodal mask;
 * ``refs/obj_XXXXXX_carved.ply`` (mesh-less only): the carved surface (BOP ply, mm) that

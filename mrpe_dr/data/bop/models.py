@@ -485,8 +485,7 @@ def write_models_dir(entries, out_dir, where: str) -> Path:
         infos = {}
         for oid, verts, faces, normals, colours, disc, cont in entries:
             d_m, c_m = _sym_to_metres(disc, cont, f"{where}: obj_id {oid}")
-            write_ply(tmp / f"obj_{oid:06d}.ply", verts, faces, normals=normals,
-                          colors=colours)
+            write_ply(tmp / f"obj_{oid:06d}.ply", verts, faces, normals=normals, colors=colours)
             infos[oid] = compute_model_info(verts, d_m, c_m)
         save_models_info(tmp / "models_info.json", infos)
         atomic_replace_dir(tmp, final)
