@@ -87,6 +87,9 @@ def load_checkpoint(path, map_location="cpu") -> dict:
     if isinstance(ext, dict) and "class_code" not in ext:
         # written before the option existed: the class code had a ReLU on the embedding
         ext["class_code"] = "relu"
+    if isinstance(ext, dict) and "decoder_act" not in ext:
+        # written before the option existed: the decoder convs ended in ReLU
+        ext["decoder_act"] = "relu"
     return ck
 
 

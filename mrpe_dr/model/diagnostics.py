@@ -47,8 +47,9 @@ def class_code_stats(extractor: nn.Module) -> dict:
 
 
 class DecoderActivity:
-    """Largest post-ReLU activation per class and channel of every decoder conv of ``extractor``
-    (shared layers and per-object parts); call :meth:`set_batch` with the batch's ``obj_index``
+    """Largest activation (after the ReLU / LeakyReLU) per class and channel of every decoder conv
+    of ``extractor`` (shared layers and per-object parts): a channel whose largest is <= 0 for a
+    class passes that class no gradient with ReLU (dead), 1/10 of it with ``decoder_act='leaky'``; call :meth:`set_batch` with the batch's ``obj_index``
     before each forward, :meth:`dead_channels` at the end, :meth:`close` to remove the hooks."""
 
     def __init__(self, extractor: nn.Module):

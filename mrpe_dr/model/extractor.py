@@ -28,7 +28,8 @@ Seven conv layers with two upsamplings: at 16x16 two 3x3 convs, bilinear x2, two
 32x32, bilinear x2, two 3x3 convs at 64x64, and a final 1x1 conv to ``2*C_g + 2`` channels. Each of
 the six 3x3 convs is followed by AdaIN (paper: ``alpha * (X - mu(X)) / sigma(X) + beta``,
 instance-wise per-channel mean and biased std with eps 1e-5, exactly ``F.instance_norm``'s
-statistics; the affine step in float32) and ReLU. ``alpha, beta`` of every layer come from the
+statistics; the affine step in float32) and ReLU (``decoder_act='leaky'``: LeakyReLU(0.1), see
+:class:`ExtractorConfig`). ``alpha, beta`` of every layer come from the
 object class: ``nn.Embedding(n_objects, embed_dim)`` (= one-hot -> FC) -> FC -> LeakyReLU -> FC ->
 LeakyReLU, then one linear layer per AdaIN layer to (alpha - 1, beta) (alpha = 1 + output, so the
 class code modulates around plain instance norm), all in float32. ``class_code='relu'`` is the
@@ -72,7 +73,7 @@ from .precision import compute_scope
 __all__ = [
     "ExtractorConfig", "FeatureExtractor", "ClassOutput", "AdaIN", "adain", "ResNetEncoder", "ConvNeXtEncoder",
     "build_encoder", "load_pretrained_encoder", "convert_convnext_official", "FEATURE_SIZE",
-    "FEATURE_TYPES", "geo_channels", "CLASS_CODES", "PER_OBJECT_MODES", "per_object_rows",
+    "FEATURE_TYPES", "geo_channels", "CLASS_CODES", "DECODER_ACTS", "PER_OBJECT_MODES", "per_object_rows",
     "expand_shared_state",
 ]
 
@@ -84,6 +85,11 @@ FEATURE_TYPES = ("pe", "xyz", "xyz_ray", "pe_ray", "rgb")
 gamma_N(X,Y,Z,d), with d the unit camera ray direction in the object frame, and (R,G,B), the
 unlit surface colour (render-and-compare)."""
 
+
+DecoderAct = Literal["relu", "leaky"]
+"""Type of ``ExtractorConfig.decoder_act``."""
+DECODER_ACTS = typing.get_args(DecoderAct)
+"""Its choices."""
 
 ClassCode = Literal["linear", "relu"]
 """Type of ``ExtractorConfig.class_code``."""
@@ -152,6 +158,12 @@ class ExtractorConfig:
     FC, LeakyReLU(0.1) in the MLP: no code dimension can die), 'relu' (ReLU on the embedding and
     in the MLP, the code before 2026-12-18: a dimension that goes negative for a class never gets
     a gradient again; checkpoints written before the key existed load as 'relu')."""
+    decoder_act: DecoderAct = "relu"
+    """Activation after each decoder AdaIN: 'relu' (the paper), 'leaky' (LeakyReLU(0.1)). With
+    ReLU, a class whose beta pushes a channel below 0 on every pixel passes that channel no
+    gradient for that class: on bench-lm ~25 % of the 480 decoder channels (43 % of the second
+    16x16 conv's) are dead per class from step ~1500 on (issue 28). No parameters: a checkpoint
+    of either loads into the other."""
     per_object: PerObjectMode = "none"
     """Capacity of each object's own: 'none' (one network for all, the paper), 'tail' (every
     object its own copy of the two 64x64 decoder convs, their skip and the output layer, SurfEmb-
@@ -294,18 +306,19 @@ class ClassEmbedding(nn.Module):
 
 
 class _DecoderConv(nn.Module):
-    """3x3 conv -> AdaIN (or InstanceNorm) -> ReLU."""
+    """3x3 conv -> AdaIN (or InstanceNorm) -> ReLU (``act='leaky'``: LeakyReLU(0.1))."""
 
-    def __init__(self, cin: int, cout: int, use_adain: bool):
+    def __init__(self, cin: int, cout: int, use_adain: bool, act: DecoderAct = "relu"):
         super().__init__()
         self.conv = nn.Conv2d(cin, cout, 3, padding=1, bias=False)
+        self.slope = 0.1 if act == "leaky" else 0.0
         self.use_adain = use_adain
         self.norm = AdaIN() if use_adain else nn.InstanceNorm2d(cout, affine=True)
 
     def forward(self, x: torch.Tensor, ab: tuple[torch.Tensor, torch.Tensor] | None) -> torch.Tensor:
         x = self.conv(x)
         x = self.norm(x, *ab) if self.use_adain else self.norm(x)
-        return F.relu(x)
+        return F.leaky_relu(x, self.slope) if self.slope else F.relu(x)
 
 
 class ClassOutput(nn.Module):
@@ -365,9 +378,10 @@ class _DecoderLayers(nn.Module):
     object's own part (``per_object`` 'tail' / 'decoder')."""
 
     def __init__(self, first: int, cin: list[int], dec: tuple[int, ...], use_adain: bool,
-                 skips: dict[int, int], c_out: int):
+                 skips: dict[int, int], c_out: int, act: DecoderAct = "relu"):
         super().__init__()
-        self.dec = nn.ModuleList(nn.Identity() if i < first else _DecoderConv(cin[i], dec[i], use_adain)
+        self.dec = nn.ModuleList(nn.Identity() if i < first
+                                 else _DecoderConv(cin[i], dec[i], use_adain, act)
                                  for i in range(6))
         self.skip32 = nn.Conv2d(skips[32], dec[1], 1) if 32 in skips and first <= 2 else None
         self.skip64 = nn.Conv2d(skips[64], dec[3], 1) if 64 in skips and first <= 4 else None
@@ -422,14 +436,15 @@ class FeatureExtractor(nn.Module):
         self._first_own = _FIRST_OWN_LAYER[cfg.per_object]
         first = self._first_own
         cin = [chans[self._top], dec[0], dec[1], dec[2], dec[3], dec[4]]
-        self.dec = nn.ModuleList(_DecoderConv(cin[i], dec[i], cfg.adain) if i < first else nn.Identity()
-                                 for i in range(6))
+        self.dec = nn.ModuleList(_DecoderConv(cin[i], dec[i], cfg.adain, cfg.decoder_act)
+                                 if i < first else nn.Identity() for i in range(6))
         # the shared skips / output layer (those of the own part live in parts[o])
         self.skip32 = nn.Conv2d(skip_cin[32], dec[1], 1) if 32 in skip_cin and first > 2 else None
         self.skip64 = nn.Conv2d(skip_cin[64], dec[3], 1) if 64 in skip_cin and first > 4 else None
         self.out = None
         if first < 6:
-            self.parts = nn.ModuleList(_DecoderLayers(first, cin, dec, cfg.adain, skip_cin, 2 * g + 2)
+            self.parts = nn.ModuleList(_DecoderLayers(first, cin, dec, cfg.adain, skip_cin, 2 * g + 2,
+                                                      cfg.decoder_act)
                                        for _ in range(cfg.n_objects))
         elif cfg.class_head:
             self.out = ClassOutput(cfg.n_objects, dec[5], 2 * g + 2)

@@ -224,3 +224,55 @@ def test_class_head_extractor():
     shared = FeatureExtractor(ExtractorConfig(**{**small, "class_head": False}))
     n_out = lambda mod: sum(p.numel() for p in mod.out.parameters())  # noqa: E731
     assert n_out(m) == 3 * n_out(shared)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_decoder_act_leaky_hand_check(dtype):
+    """A decoder conv ends in max(y, 0) ('relu') or max(y, 0.1 y) ('leaky') of the AdaIN output y,
+    with the same weights (the option has no parameters)."""
+    from mrpe_dr.model.extractor import _DecoderConv
+
+    torch.manual_seed(0)
+    relu = _DecoderConv(4, 6, True, "relu").to(dtype)
+    leaky = _DecoderConv(4, 6, True, "leaky").to(dtype)
+    leaky.load_state_dict(relu.state_dict())
+    x = torch.randn(2, 4, 8, 8, dtype=dtype)
+    a, b = 1 + 0.3 * torch.randn(2, 6, dtype=dtype), torch.randn(2, 6, dtype=dtype)
+    h = relu.conv(x)
+    mu, sd = h.mean(dim=(2, 3), keepdim=True), h.var(dim=(2, 3), unbiased=False, keepdim=True)
+    y = a[:, :, None, None] * (h - mu) / torch.sqrt(sd + 1e-5) + b[:, :, None, None]
+    assert (y < 0).any() and (y > 0).any()
+    tol = dict(rtol=1e-5, atol=1e-6)  # AdaIN's affine step runs in float32 for every dtype
+    torch.testing.assert_close(relu(x, (a, b)), y.clamp(min=0), **tol)
+    torch.testing.assert_close(leaky(x, (a, b)), torch.where(y > 0, y, 0.1 * y), **tol)
+
+
+def test_decoder_act_leaky_passes_gradient_to_a_dead_channel():
+    """A class whose beta holds a channel below 0 on every pixel: with ReLU the channel's conv
+    weights get no gradient from that class's rows, with LeakyReLU 1/10 of the linear one."""
+    from mrpe_dr.model.extractor import _DecoderConv
+
+    torch.manual_seed(0)
+    x = torch.randn(3, 4, 8, 8)
+    a, b = torch.ones(3, 5), torch.full((3, 5), 50.0)  # channels 1..4 on everywhere
+    b[:, 0] = -50.0  # channel 0 off for every row (instance-normed values are within +-8 at 64 px)
+    grads = {}
+    for act in ("relu", "leaky"):
+        torch.manual_seed(1)
+        m = _DecoderConv(4, 5, True, act)
+        m(x, (a, b)).sum().backward()
+        grads[act] = m.conv.weight.grad
+    assert grads["relu"][0].abs().max() == 0
+    assert grads["leaky"][0].abs().max() > 0
+    torch.testing.assert_close(grads["leaky"][1:], grads["relu"][1:])  # channels on everywhere: the same
+
+
+def test_decoder_act_state_dicts_interchange():
+    small = dict(n_objects=2, widths=(8, 8, 8, 8), decoder_widths=(8,) * 6)
+    for mode in ("none", "tail"):
+        relu = FeatureExtractor(ExtractorConfig(per_object=mode, **small))
+        leaky = FeatureExtractor(ExtractorConfig(per_object=mode, decoder_act="leaky", **small))
+        leaky.load_state_dict(relu.state_dict())  # strict: no key added or missing
+        assert all(c.slope == 0.1 for c in leaky.modules() if hasattr(c, "slope"))
+    with pytest.raises(ConfigError, match="decoder_act"):
+        from_dict(MRPEConfig, {"extractor": {"decoder_act": "gelu"}})
