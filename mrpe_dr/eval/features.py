@@ -336,6 +336,7 @@ def evaluate_features(checkpoint, dataset, split: str = "test", scene_ids=None,
     dead = activity.dead_channels()
     activity.close()
     report = {"checkpoint": str(checkpoint), "step": int(su.ck.get("step", -1)), "dataset": str(dataset),
+              "dataset_resolved": str(Path(dataset).resolve()),
               "split": split, "scene_ids": list(scene_ids) if scene_ids else None,
               "feature": ecfg.feature, "n_freqs": ecfg.n_freqs, "min_amplitude": min_amplitude,
               "all": allv, "per_object": per_obj, "per_object_mode": ecfg.per_object,
@@ -417,7 +418,10 @@ def _per_object_lines(rep: dict) -> list[str]:
 def _comparable(reps: list[dict]) -> list[str]:
     """What differs between the reports in what was scored (empty: the same instances)."""
     out = []
-    for key in ("dataset", "split", "scene_ids", "feature", "n_freqs", "min_amplitude"):
+    # the same folder named from two working directories is the same dataset (reports written
+    # before the resolved path was recorded compare the names as given)
+    ds = "dataset_resolved" if all("dataset_resolved" in r for r in reps) else "dataset"
+    for key in (ds, "split", "scene_ids", "feature", "n_freqs", "min_amplitude"):
         vals = [r.get(key) for r in reps]
         if any(v != vals[0] for v in vals[1:]):
             out.append(f"{key} {' vs '.join(map(str, vals))}")

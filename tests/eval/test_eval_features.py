@@ -180,6 +180,13 @@ def test_compare_reports_differences_and_comparability(tmp_path, capsys):
     text = ef.compare_reports([a, other], ["base", "lever"])
     assert "not scored on the same instances" in text
     assert "scene_ids [1, 2] vs [1]" in text and "instances per object 5/5 vs 4/4" in text
+    # one folder named from two working directories is one dataset; two folders are two
+    rel, ab = dict(a, dataset="data/bench"), dict(b, dataset="/work/data/bench")
+    assert "not scored" in ef.compare_reports([rel, ab], ["base", "lever"])
+    rel["dataset_resolved"] = ab["dataset_resolved"] = "/work/data/bench"
+    assert "not scored" not in ef.compare_reports([rel, ab], ["base", "lever"])
+    ab["dataset_resolved"] = "/work/data/other"
+    assert "dataset_resolved /work/data/bench vs /work/data/other" in ef.compare_reports([rel, ab], ["b", "l"])
     with pytest.raises(ValueError):
         ef.compare_reports([a], ["base"])
     # the command line: folders or files, labelled by the run folder
