@@ -133,6 +133,11 @@ class TrainConfig:
     """Start from the model weights of this checkpoint (optimiser and schedule fresh; a shared
     extractor is expanded into the per-object parts of ``model.extractor.per_object``, each a copy
     of the layers it replaces); ignored when resuming from <out>/last.pt. Empty: random init."""
+    freeze_bn: bool = False
+    """BatchNorm layers normalise with their running statistics and keep them (eval mode) while
+    their affine weights train: for warm-starts, and for per-object parts (``per_object=
+    'extractor'``) whose BatchNorm sees only an object's ~2 rows of a batch. False: batch
+    statistics (the paper)."""
     progress: bool = True
     """Show a progress bar."""
 

@@ -33,7 +33,17 @@ from .config import RESUMABLE_KEYS, TrainConfig
 from .log import append_jsonl, last_logged_step, plot_log, truncate_log
 from .schedule import OCCLUSION_SEED_STRIDE, StepSampler, lr_factor, lr_lambda
 
-__all__ = ["Trainer"]
+__all__ = ["Trainer", "freeze_batchnorm"]
+
+
+def freeze_batchnorm(model: torch.nn.Module) -> int:
+    """Put every BatchNorm layer of ``model`` in eval mode (normalise with the running statistics
+    and leave them as they are; the affine weights still train); the number of such layers.
+    Call after ``model.train()``, which undoes it."""
+    bns = [m for m in model.modules() if isinstance(m, torch.nn.modules.batchnorm._BatchNorm)]
+    for m in bns:
+        m.eval()
+    return len(bns)
 
 
 class _Timer:
@@ -401,6 +411,8 @@ class Trainer:
         ck_path = self.out / "last.pt"
         self._start(ck_path)
         self.model.train()
+        if cfg.freeze_bn:
+            freeze_batchnorm(self.model)
         it = iter(self.loader(self.step))
         bar = self._progress_bar() if main_rank and cfg.progress else None
         last = {}
