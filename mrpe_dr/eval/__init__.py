@@ -2,7 +2,7 @@
 
 Two modes of one command (see ``--help``):
 
-* **model mode** (``checkpoint=...``): runs :class:`mrpe_dr.pipeline.PoseEstimator` (MRPE, or
+* **model mode** (``checkpoint=...``): runs :class:`mrpe_dr.infer.estimator.PoseEstimator` (MRPE, or
   the PnP baseline with ``method=pnp``) on every image of ``test_targets_bop19.json`` and scores
   the poses;
 * **results mode** (``results=FILE.csv``): scores an existing BOP19 results CSV of any method,

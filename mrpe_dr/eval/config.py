@@ -99,7 +99,7 @@ it on and what to write); ``mrpe_dr.predict`` uses them too, so it gives eval's 
 
 
 def estimator_kwargs(cfg: EvalConfig) -> dict:
-    """The keyword arguments of :meth:`mrpe_dr.pipeline.PoseEstimator.from_checkpoint` that come
+    """The keyword arguments of :meth:`mrpe_dr.infer.estimator.PoseEstimator.from_checkpoint` that come
     from the config (:data:`ESTIMATOR_KEYS`)."""
     return {k: getattr(cfg, k) for k in ESTIMATOR_KEYS}
 

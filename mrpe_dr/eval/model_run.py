@@ -182,9 +182,9 @@ def _write_results(writer, stage_w: dict, s: int, i: int, results: list, time_s:
 
 
 def _estimator(cfg: EvalConfig, split: dict):
-    """The :class:`~mrpe_dr.pipeline.PoseEstimator` of the config and the names of its
+    """The :class:`~mrpe_dr.infer.estimator.PoseEstimator` of the config and the names of its
     intermediate stages (``medoid``, ``iter_1``.. for MRPE; none for PnP)."""
-    from ..pipeline import PoseEstimator, iter_stage
+    from ..infer.estimator import PoseEstimator, iter_stage
 
     est = PoseEstimator.from_checkpoint(
         cfg.checkpoint, cfg.dataset, refs_dir=cfg.refs_dir or None, obj_ids=split["obj_ids"],

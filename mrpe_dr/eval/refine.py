@@ -237,8 +237,8 @@ def format_report(rep: dict) -> str:
              "| stage | rotation (deg) | lateral (mm) | depth |z/z_gt - 1| |", "|---|---|---|---|"]
     for name, e in rep["stages"].items():
         lines.append(f"| {name} | {e['rot_deg']:.2f} | {e['lateral_mm']:.2f} | {e['depth_rel']:.4f} |")
-    lines += ["", f"response from the ground truth with one known error (median remaining share "
-              f"after each iteration; 1.0 = left as it was, 0 = removed):", "",
+    lines += ["", "response from the ground truth with one known error (median remaining share "
+              "after each iteration; 1.0 = left as it was, 0 = removed):", "",
               "| start error | " + " | ".join(f"iter {k + 1}" for k in range(rep["iters"])) + " |",
               "|---|" + "---|" * rep["iters"]]
     label = {"depth_far": f"depth +{100 * p['depth']:g} %", "depth_near": f"depth -{100 * p['depth']:g} %",

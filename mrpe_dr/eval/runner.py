@@ -20,8 +20,6 @@ from .results_mode import score_results_file
 
 def run(cfg: EvalConfig) -> dict:
     """Run the evaluation of ``cfg`` (module docstring); returns the metrics dict."""
-    from ..metrics.scores import add_s_recall, evaluate_split
-
     if not cfg.out:
         raise EvalError("key 'out' is required (the output folder)")
     if not cfg.checkpoint and not cfg.results:

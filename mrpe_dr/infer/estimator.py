@@ -59,10 +59,10 @@ import cv2
 import numpy as np
 import torch
 
-from .geometry.camera import crop_box_from_bbox, crop_image, crop_intrinsics
-from .geometry.encoding import GATE_AMPLITUDE, normalization_params
-from .model.extractor import FEATURE_SIZE
-from .model.mrpe import decode_geometry
+from ..geometry.camera import crop_box_from_bbox, crop_image, crop_intrinsics
+from ..geometry.encoding import GATE_AMPLITUDE, normalization_params
+from ..model.extractor import FEATURE_SIZE
+from ..model.mrpe import decode_geometry
 
 __all__ = ["PoseEstimator", "solve_pnp", "FEATURE_SIZE", "STAGE_CROP", "STAGE_MULTI",
            "STAGE_EXTRACTOR", "STAGE_PNP", "iter_stage"]
@@ -261,11 +261,11 @@ class PoseEstimator:
         ``<dataset>/models/obj_XXXXXX.ply`` (or, for mesh-less references, the carved surfaces)
         and builds the renderer. Other keywords go to the constructor.
         """
-        from .checkpoint import CheckpointError, build_model, check_objects, load_checkpoint
-        from .data import bop
-        from .data.meshes import load_meshes
-        from .refs.store import load_carved_meshes, load_refs, load_refs_meta
-        from .render import FeatureRenderer
+        from ..checkpoint import CheckpointError, build_model, check_objects, load_checkpoint
+        from ..data import bop
+        from ..data.meshes import load_meshes
+        from ..refs.store import load_carved_meshes, load_refs, load_refs_meta
+        from ..render import FeatureRenderer
 
         ck = load_checkpoint(ckpt_path)
         if obj_ids is None:
@@ -295,7 +295,7 @@ class PoseEstimator:
                         f"{np.round(rc, 5).tolist()} and scale {rs:.5f} but its mesh in "
                         f"{dataset_root} gives {np.round(c, 5).tolist()} and {float(s):.5f}: the "
                         f"references belong to other meshes; rerun `just render-refs`")
-        from .model.mrpe import ReferenceBank
+        from ..model.mrpe import ReferenceBank
 
         bank = ReferenceBank.from_objects(per_obj)
         renderer = FeatureRenderer(meshes, variant=variant)
@@ -304,7 +304,7 @@ class PoseEstimator:
             if mesh_less:
                 raise CheckpointError(f"checkpoint {ck['_path']}: feature 'rgb' needs the objects' "
                                       f"coloured meshes; the references {refs_dir} are mesh-less")
-            from .render.colors import SurfaceColors
+            from ..render.colors import SurfaceColors
 
             kw["colors"] = SurfaceColors.from_dataset(dataset_root, obj_ids)
         est = cls(model, bank, renderer, obj_ids=[int(o) for o in ck["obj_ids"]], device=device,

@@ -8,8 +8,8 @@ is needed::
     python -m mrpe_dr.predict --image IMG.png --K cam.json --boxes boxes.json \\
         --checkpoint runs/demo/train/last.pt --models data/demo/models --out runs/predict
 
-The poses are those of :class:`mrpe_dr.pipeline.PoseEstimator`, built with
-:meth:`~mrpe_dr.pipeline.PoseEstimator.from_checkpoint` exactly as ``mrpe_dr.eval``'s model mode
+The poses are those of :class:`mrpe_dr.infer.estimator.PoseEstimator`, built with
+:meth:`~mrpe_dr.infer.estimator.PoseEstimator.from_checkpoint` exactly as ``mrpe_dr.eval``'s model mode
 builds it (``mrpe_dr/eval/model_run.py``), with the estimator settings (``method``, ``n_iters``,
 ``crop_scale``, ``variant``, PnP keys) read from eval's config (``configs/eval.yaml``) unless a
 flag here sets them: the same box on the same image gives the same pose as ``mrpe_dr.eval``. The
@@ -58,8 +58,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .data import bop
-from .data.bop.errors import checked_number, checked_vector, required_field
+from ..data import bop
+from ..data.bop.errors import checked_number, checked_vector, required_field
 
 __all__ = ["PredictError", "predict", "main", "load_intrinsics", "check_camera_matrix",
            "load_boxes", "check_boxes", "image_ids_from_path", "default_checkpoint",
@@ -82,7 +82,7 @@ def _shipped() -> tuple[str, str] | None:
     once into the cache (``~/.cache/mrpe_dr``) after its checks, or None when this version
     carries none. A damaged or refused shipped model is an error (ShippedModelError, a
     CheckpointError), not a silent fallback."""
-    from . import weights
+    from .. import weights
 
     if not weights.has_shipped():
         return None
@@ -173,7 +173,7 @@ def load_intrinsics(spec, im_id: int | None = None) -> tuple[np.ndarray, str]:
 
 
 def _load_intrinsics_file(path: str, im_id: int | None) -> tuple[np.ndarray, str]:
-    from .data.bop.files import load_json
+    from ..data.bop.files import load_json
 
     content = load_json(path, object)
     if isinstance(content, list):
@@ -222,7 +222,7 @@ def _pick_image(entries: dict, path: str, scene_id, im_id, what: str) -> list:
 def load_boxes(path, scene_id: int | None = None, im_id: int | None = None) -> list[dict]:
     """The boxes of ``--boxes FILE`` -> ``[dict(obj_id, bbox [4 floats], score, where)]`` in file
     order (formats in the module docstring); ``where`` names the file and the entry."""
-    from .data.bop.files import load_json
+    from ..data.bop.files import load_json
 
     path = os.fspath(path)
     content = load_json(path, object)
@@ -288,7 +288,7 @@ def _boxes_from_gt_info(path: str, scene_id, im_id) -> list[dict]:
 def check_boxes(boxes: list[dict], width: int, height: int, image: str) -> None:
     """Refuse a box that the estimator could not use (PredictError naming the box): no area,
     not overlapping the image, or more than ``MAX_BOX_SIZE`` times the image."""
-    from .pipeline import MAX_BOX_SIZE
+    from .estimator import MAX_BOX_SIZE
 
     if not boxes:
         raise PredictError("no boxes: give --boxes FILE and/or --box OBJ_ID X Y W H")
@@ -339,9 +339,9 @@ def _dataset_root(models: str):
 def _eval_config(config: str | None, overrides: dict):
     """eval's config (its default file, configs/eval.yaml where present) with the flags given
     here: the estimator settings of ``predict`` are ``mrpe_dr.eval``'s."""
-    from .config import load_config
-    from .eval.cli import default_config
-    from .eval.config import EvalConfig
+    from ..config import load_config
+    from ..eval.cli import default_config
+    from ..eval.config import EvalConfig
 
     cfg = load_config(EvalConfig, config if config is not None else default_config())
     for k, v in overrides.items():
@@ -351,10 +351,10 @@ def _eval_config(config: str | None, overrides: dict):
 
 
 def build_estimator(checkpoint: str, models: str, obj_ids, cfg, refs_dir: str | None = None):
-    """The :class:`~mrpe_dr.pipeline.PoseEstimator` of ``checkpoint`` for the objects
+    """The :class:`~mrpe_dr.infer.estimator.PoseEstimator` of ``checkpoint`` for the objects
     ``obj_ids`` of the models folder, built as ``mrpe_dr.eval``'s model mode builds it."""
-    from .eval.config import estimator_kwargs
-    from .pipeline import PoseEstimator
+    from ..eval.config import estimator_kwargs
+    from .estimator import PoseEstimator
 
     with _dataset_root(models) as root:
         return PoseEstimator.from_checkpoint(
@@ -397,7 +397,7 @@ def boxes_from_args(box_args) -> list[dict]:
 
 def _check_models(boxes: list[dict], checkpoint: str, models: str) -> None:
     """Every box's object is known to the checkpoint and has a model in ``models``."""
-    from .checkpoint import load_checkpoint
+    from ..checkpoint import load_checkpoint
 
     info_path = os.path.join(models, "models_info.json")
     if not os.path.isfile(info_path):
@@ -443,7 +443,7 @@ def predict(image: str, K_spec, boxes_file: str | None, box_args, checkpoint: st
     _check_models(boxes, checkpoint, models)
     # ---- the estimator, as eval builds it
     cfg = _eval_config(config, settings or {})
-    from . import runs
+    from .. import runs
 
     runs.check_device(cfg.device, error=PredictError)
     runs.check_variant(cfg.variant, error=PredictError)
@@ -476,7 +476,7 @@ def predict(image: str, K_spec, boxes_file: str | None, box_args, checkpoint: st
            "timings_s": info["timings"], "model_load_s": load_s, "warmup": bool(warmup),
            "poses": _pose_entries(boxes, results, info), "results_csv": os.fspath(csv_path),
            "overlay": os.fspath(png_path)}
-    from .fsio import atomic_write_text
+    from ..fsio import atomic_write_text
 
     atomic_write_text(out_dir / "poses.json", _dumps(doc))
     return doc
@@ -497,8 +497,8 @@ def _overlay(rgb, K, boxes, results, renderer, path) -> None:
     eval's overlays (:mod:`mrpe_dr.viz`, the renderer of the estimator, the image K)."""
     import cv2
 
-    from . import viz
-    from .data.validate import nearest_rotation
+    from .. import viz
+    from ..data.validate import nearest_rotation
 
     img = rgb.copy()
     H, W = img.shape[:2]
@@ -607,12 +607,12 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    from .checkpoint import CheckpointError
-    from .config import ConfigError
-    from .eval.config import EvalError
+    from ..checkpoint import CheckpointError
+    from ..config import ConfigError
+    from ..eval.config import EvalError
 
     try:
-        from .refs.store import RefsError
+        from ..refs.store import RefsError
     except ImportError:  # pragma: no cover
         RefsError = PredictError  # noqa: N806
     for k in ("n_iters", "threads"):

@@ -22,7 +22,7 @@ from mrpe_dr.checkpoint import CheckpointError
 from mrpe_dr.data import bop
 from mrpe_dr.geometry.camera import crop_box_from_bbox, crop_intrinsics
 from mrpe_dr.geometry.encoding import positional_encoding_image
-from mrpe_dr.pipeline import PoseEstimator, solve_pnp
+from mrpe_dr.infer.estimator import PoseEstimator, solve_pnp
 
 ADD_KEYS = ("add_s_0.02d", "add_s_0.05d", "add_s_0.1d", "add_s_auc")
 

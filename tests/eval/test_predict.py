@@ -17,7 +17,7 @@ import pytest
 
 from eval_testlib import K, TEST_LAYOUT
 from mrpe_dr import eval as ev
-from mrpe_dr import predict as pr
+from mrpe_dr.infer import predict as pr
 from mrpe_dr.data import bop
 
 SCENE, IM = 1, 0  # an image with both objects

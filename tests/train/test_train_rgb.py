@@ -56,7 +56,7 @@ def test_rgb_training_targets_estimator_and_feature_report(coloured_ds, train_re
     ck = tmp_path / "run" / "last.pt"
     assert ck.exists()
 
-    from mrpe_dr.pipeline import PoseEstimator
+    from mrpe_dr.infer.estimator import PoseEstimator
 
     est = PoseEstimator.from_checkpoint(ck, coloured_ds)
     assert est.refs.color is not None

@@ -101,7 +101,7 @@ def test_fp16_storage_loses_nothing_measurable(shipped, tiny_ckpt, tiny_ds, tmp_
     """The network's outputs (extractor features) and the estimator's poses, fp32 original
     against the shipped fp16 file."""
     from mrpe_dr.data import bop
-    from mrpe_dr.pipeline import PoseEstimator
+    from mrpe_dr.infer.estimator import PoseEstimator
 
     pt, _ = shipped
     ck = load_shipped(path=pt)
@@ -212,7 +212,7 @@ def test_ship_cli(tiny_ckpt, eval_dir, tmp_path, capsys):
 
 
 def test_predict_defaults_use_the_shipped_model(shipped, tmp_path, monkeypatch):
-    from mrpe_dr import predict as pr
+    from mrpe_dr.infer import predict as pr
 
     wdir = tmp_path / "w"
     wdir.mkdir()
@@ -271,7 +271,7 @@ def test_predict_runs_on_the_shipped_defaults(shipped, tiny_ds, tmp_path, monkey
     objects' models folder. The tiny model's references belong to the tiny dataset's meshes (the
     estimator refuses references of other meshes), so its models folder stands in for the
     generated procedural one here (that one is tested above)."""
-    from mrpe_dr import predict as pr
+    from mrpe_dr.infer import predict as pr
     from mrpe_dr.data import bop
 
     monkeypatch.setattr(weights, "procedural_models_dir",
