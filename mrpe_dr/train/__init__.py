@@ -14,7 +14,7 @@ augmentation (paste another sample's object; modal mask shrinks, amodal kept) ->
 Reproducibility and resume: the data order is a pure function of ``(seed, epoch)`` and every
 augmentation of ``(seed, epoch, index)`` or ``(seed, step)``, so ``resume`` from the atomic
 checkpoint ``<out>/last.pt`` (model, optimizer, scheduler, step; written every ``ckpt_every``
-steps, at the end, and on Ctrl-C at the step it stopped at) continues exactly where an
+steps, at the end, and on Ctrl-C or SIGTERM at the step it stopped at) continues exactly where an
 uninterrupted run would be. Outputs in ``out``: ``config.yaml``, ``log.jsonl`` (one line per
 logged step), ``loss.png``, ``last.pt`` and, with ``snapshot_every``, the weights at every that
 many steps in ``snapshots/`` (for learning curves). ``run.json`` is the run's identity (the

@@ -8,7 +8,9 @@ from __future__ import annotations
 import contextlib
 import math
 import os
+import signal
 import sys
+import threading
 import time
 from contextlib import contextmanager
 from pathlib import Path
@@ -33,7 +35,27 @@ from .config import RESUMABLE_KEYS, TrainConfig
 from .log import append_jsonl, last_logged_step, plot_log, truncate_log
 from .schedule import OCCLUSION_SEED_STRIDE, StepSampler, lr_factor, lr_lambda
 
-__all__ = ["Trainer", "freeze_batchnorm"]
+__all__ = ["Trainer", "freeze_batchnorm", "sigterm_as_interrupt"]
+
+
+@contextmanager
+def sigterm_as_interrupt():
+    """Within the block, SIGTERM (``kill``, a job scheduler's stop, the end of a session) raises
+    KeyboardInterrupt in the main thread, so a stopped run writes the checkpoint of its step as
+    Ctrl-C does instead of losing the steps since the last one; the previous handler comes back
+    after. Outside the main thread (where no handler can be set) it does nothing."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def handler(signum, frame):
+        raise KeyboardInterrupt(f"signal {signum}")
+
+    prev = signal.signal(signal.SIGTERM, handler)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, prev)
 
 
 def freeze_batchnorm(model: torch.nn.Module) -> int:
@@ -396,8 +418,10 @@ class Trainer:
     def run(self) -> dict:
         """Train (resuming from ``out/last.pt`` when ``resume``); rank 0 holds ``out/.run.lock``
         and records the run's identity in ``out/run.json``: a resume with other inputs or
-        settings is refused."""
+        settings is refused. Ctrl-C and SIGTERM stop it with the checkpoint of the step it was
+        at (:func:`sigterm_as_interrupt`)."""
         with contextlib.ExitStack() as stack:
+            stack.enter_context(sigterm_as_interrupt())
             if self.rank == 0:
                 runs.check_writable_dir(self.out, "out", error=ConfigError)
                 runs.claim_folder(self.out, "train", error=ConfigError)

@@ -79,3 +79,33 @@ def test_ctrl_c_inside_the_weight_update_keeps_the_last_checkpoint(
     assert "inside the weight update of step 3" in capsys.readouterr().err
     assert load_checkpoint(out / "last.pt")["step"] == 2
     assert _logged_steps(out) == [2]
+
+
+def test_sigterm_writes_the_checkpoint_of_its_step(train_ds, train_refs, tmp_path, monkeypatch,
+                                                   capsys):
+    """``kill`` (SIGTERM) stops training as Ctrl-C does: the checkpoint of the step it was at,
+    not the last periodic one; the process's SIGTERM handler is restored afterwards."""
+    import os
+    import signal
+
+    reached = []  # without the trainer's handler SIGTERM lands here (and not on pytest's life)
+
+    def fallback(signum, frame):
+        reached.append(signum)
+    before = signal.signal(signal.SIGTERM, fallback)
+    orig = Trainer.train_step
+
+    def step_fn(self, batch):
+        if self.step == 3:
+            os.kill(os.getpid(), signal.SIGTERM)
+        return orig(self, batch)
+    monkeypatch.setattr(Trainer, "train_step", step_fn)
+    out = tmp_path / "killed"
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            _trainer(train_ds, train_refs, out).run()
+        assert f"interrupted at step 3; wrote {out / 'last.pt'}" in capsys.readouterr().err
+        assert load_checkpoint(out / "last.pt")["step"] == 3  # ckpt_every=2: not the step-2 one
+        assert not reached and signal.getsignal(signal.SIGTERM) is fallback
+    finally:
+        signal.signal(signal.SIGTERM, before)
