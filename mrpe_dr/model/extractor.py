@@ -162,8 +162,9 @@ class ExtractorConfig:
     """Activation after each decoder AdaIN: 'relu' (the paper), 'leaky' (LeakyReLU(0.1)). With
     ReLU, a class whose beta pushes a channel below 0 on every pixel passes that channel no
     gradient for that class: on bench-lm ~25 % of the 480 decoder channels (43 % of the second
-    16x16 conv's) are dead per class from step ~1500 on (issue 28). No parameters: a checkpoint
-    of either loads into the other."""
+    16x16 conv's) are off per class from step ~1500 on. With 'leaky' they stay off (the loss
+    prefers them so) and G_q gains 0.3 % d (issue 28, docs/results.md). No parameters: a
+    checkpoint of either loads into the other."""
     per_object: PerObjectMode = "none"
     """Capacity of each object's own: 'none' (one network for all, the paper), 'tail' (every
     object its own copy of the two 64x64 decoder convs, their skip and the output layer, SurfEmb-
