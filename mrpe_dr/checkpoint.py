@@ -24,7 +24,7 @@ from .config import from_dict
 from .fsio import atomic_open
 
 __all__ = ["save_checkpoint", "load_checkpoint", "build_model", "CheckpointError",
-           "check_objects", "check_finite", "first_non_finite"]
+           "check_objects", "check_finite", "first_non_finite", "PRE_OPTION_VALUES"]
 
 
 class CheckpointError(ValueError):
@@ -59,6 +59,15 @@ def check_finite(state: dict, path, what: str = "checkpoint") -> None:
             f"snapshots/) or train again (resume=false)")
 
 
+PRE_OPTION_VALUES = {
+    ("head", "fc_activation"): "relu",  # the heads were built with ReLU (default now LeakyReLU)
+    ("extractor", "class_code"): "relu",  # the class code had a ReLU on the embedding
+    ("extractor", "decoder_act"): "relu",  # the decoder convs ended in ReLU
+}
+"""``model_config`` keys added after checkpoints were first written, with the value that the
+network of a checkpoint without the key was built with (so its weights mean what they did)."""
+
+
 def load_checkpoint(path, map_location="cpu") -> dict:
     """An mrpe_dr checkpoint (see the module docstring) with ``_path`` added; a
     :class:`CheckpointError` naming the file when it is missing, unreadable, not an mrpe_dr
@@ -78,18 +87,11 @@ def load_checkpoint(path, map_location="cpu") -> dict:
                               f"not a state dict (not an mrpe_dr checkpoint?)")
     check_finite(ck["model"], path)
     ck["_path"] = str(path)
-    head = ck["model_config"].get("head") if isinstance(ck["model_config"], dict) else None
-    if isinstance(head, dict) and "fc_activation" not in head:
-        # written before the option existed: those heads were built with ReLU (the default is
-        # now LeakyReLU, see mrpe_dr.model.heads)
-        head["fc_activation"] = "relu"
-    ext = ck["model_config"].get("extractor") if isinstance(ck["model_config"], dict) else None
-    if isinstance(ext, dict) and "class_code" not in ext:
-        # written before the option existed: the class code had a ReLU on the embedding
-        ext["class_code"] = "relu"
-    if isinstance(ext, dict) and "decoder_act" not in ext:
-        # written before the option existed: the decoder convs ended in ReLU
-        ext["decoder_act"] = "relu"
+    mc = ck["model_config"]
+    for (section, key), value in PRE_OPTION_VALUES.items():
+        sub = mc.get(section) if isinstance(mc, dict) else None
+        if isinstance(sub, dict) and key not in sub:
+            sub[key] = value
     return ck
 
 
