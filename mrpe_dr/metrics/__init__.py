@@ -3,6 +3,8 @@
 - :mod:`.pose_error`: ``add``, ``adi``, ``mssd``, ``mspd``, ``re``, ``te``, ``proj``, ``vsd``.
 - :mod:`.visibility`, :mod:`.misc`: visibility masks, distance images, projections.
 - :mod:`.matching`: ``match_poses`` (greedy by score), ``preselect_estimates`` (top inst_count).
+- :mod:`.errors`: ``calc_errors`` (bop_toolkit's ``eval_calc_errors``: pre-selection, errors with
+  its shortcuts), ``normalize_errors``.
 - :mod:`.scores`: ``evaluate_split`` (BOP19 AR_VSD / AR_MSSD / AR_MSPD / AR and ADD(-S)),
   ``add_s_recall`` (ADD(-S) of any estimate set), ``auc_posecnn`` (YCB-V AUC).
 

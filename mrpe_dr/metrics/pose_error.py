@@ -53,7 +53,7 @@ def mspd(R_e, t_e, R_g, t_g, K, pts, syms) -> float:
 
     As :func:`mssd` but with the 2D distances of the projections by ``K`` (not normalized by the
     image width: BOP multiplies the error by ``640 / image_width`` before thresholding, see
-    :mod:`mrpe_dr.metrics.scores`).
+    :func:`mrpe_dr.metrics.errors.normalize_errors`).
     """
     R_g, t_g = misc.as_rotation(R_g), misc.as_translation(t_g)
     proj_est = misc.project_pts(pts, K, R_e, t_e)

@@ -1,20 +1,10 @@
-"""End-to-end scoring of one BOP test split: BOP19 average recalls and the classic ADD(-S).
+"""Scores of one BOP test split: BOP19 average recalls and the classic ADD(-S).
 
 The procedure is bop_toolkit's ``eval_bop19_pose.py`` -> ``eval_calc_errors.py`` ->
 ``eval_calc_scores.py`` (``score.calc_localization_scores``), for the 6D *localization* task,
-with ``n_top = -1`` and ``visib_gt_min = -1`` (the BOP19 settings):
+with ``n_top = -1`` and ``visib_gt_min = -1`` (the BOP19 settings). Steps 1-3 (pre-selection,
+errors, normalization) are :mod:`mrpe_dr.metrics.errors`; this module does the rest:
 
-1. **Pre-selection** per target (scene_id, im_id, obj_id): the ``inst_count`` estimates with the
-   highest score (:func:`mrpe_dr.metrics.matching.preselect_estimates`).
-2. **Errors** of each pre-selected estimate w.r.t. every GT instance of the same object in its
-   image (all instances, valid or not), with bop_toolkit's shortcuts:
-   - MSSD, ADD, ADI: error ``inf`` when ``||t_e - t_g|| >= diameter`` (the bounding spheres do
-     not overlap), else the error itself;
-   - VSD: error 1 for every tau when the projections of the bounding spheres (radius
-     ``diameter / 2``) do not overlap (``misc.overlapping_sphere_projections``);
-   - MSPD: no shortcut.
-3. **Normalization** before thresholding: MSSD / ADD / ADI divided by the object diameter; MSPD
-   multiplied by ``640 / image_width``.
 4. **Valid GT instances** (the targets): in each image, for each target object, the
    ``inst_count`` GT instances with the largest ``visib_fract`` (ties: GT order; a GT without
    ``visib_fract`` counts as fully visible). With ``visib_gt_min >= 0`` instead: every GT of a
@@ -45,13 +35,13 @@ Units: mm (poses, points, diameters, depth); px for MSPD.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
-from typing import Callable, Mapping, NamedTuple, Sequence
+from typing import Callable, Mapping, Sequence
 
 import numpy as np
 
-from . import misc, pose_error
-from .matching import match_poses, n_top_for_target, preselect_estimates
+from .errors import (BOP19_VSD_TAUS, calc_errors, has_depth, image_gts, normalize_errors,
+                     target_key, visib_fract)
+from .matching import match_poses, preselect_estimates
 
 __all__ = [
     "BOP19_VSD_TAUS",
@@ -61,15 +51,12 @@ __all__ = [
     "ADD_S_THS",
     "auc_posecnn",
     "gt_valid_mask",
-    "calc_errors",
-    "normalize_errors",
     "localization_recall",
     "add_s_recall",
     "evaluate_split",
 ]
 
 # The BOP19 values, written as bop_toolkit builds them (``list(np.arange(0.05, 0.51, 0.05))``).
-BOP19_VSD_TAUS = [float(x) for x in np.arange(0.05, 0.51, 0.05)]
 BOP19_VSD_CORRECT_THS = [float(x) for x in np.arange(0.05, 0.51, 0.05)]
 BOP19_MSSD_THS = [float(x) for x in np.arange(0.05, 0.51, 0.05)]
 BOP19_MSPD_THS = [float(x) for x in np.arange(5, 51, 5)]
@@ -117,62 +104,16 @@ def auc_posecnn(errors, max_error: float = 100.0) -> float:
 
 
 # --------------------------------------------------------------------------------------------
-# Input normalization.
+# Valid GT instances (the targets).
 # --------------------------------------------------------------------------------------------
-def _key(d: Mapping) -> tuple[int, int, int]:
-    return int(d["scene_id"]), int(d["im_id"]), int(d["obj_id"])
-
-
 def _targets_by_image(targets: Sequence[Mapping]) -> dict[tuple[int, int], dict[int, Mapping]]:
     out: dict[tuple[int, int], dict[int, Mapping]] = {}
     for t in targets:
-        s, i, o = _key(t)
+        s, i, o = target_key(t)
         if int(t["inst_count"]) < 0:
             raise ValueError(f"target {(s, i, o)}: negative inst_count")
         out.setdefault((s, i), {})[o] = t
     return out
-
-
-def _image_gts(gts: Mapping, scene_id: int, im_id: int) -> list:
-    try:
-        return gts[(scene_id, im_id)]
-    except KeyError:
-        raise ValueError(f"no ground truth for the target image (scene {scene_id}, im {im_id})")
-
-
-def _camera(cameras: Mapping | None, scene_id: int, im_id: int):
-    """(K, depth_getter or None) of an image; the entry is K itself or a dict with 'K' and an
-    optional 'depth' (an (H, W) array in mm or a zero-argument callable returning it)."""
-    if cameras is None or (scene_id, im_id) not in cameras:
-        raise ValueError(f"no camera for image (scene {scene_id}, im {im_id})")
-    cam = cameras[(scene_id, im_id)]
-    if isinstance(cam, Mapping):
-        K = np.asarray(cam["K"], dtype=np.float64).reshape(3, 3)
-        depth = cam.get("depth")
-    else:
-        K = np.asarray(cam, dtype=np.float64).reshape(3, 3)
-        depth = None
-    return K, depth
-
-
-def _has_depth(cameras: Mapping | None, scene_id: int, im_id: int) -> bool:
-    if cameras is None or (scene_id, im_id) not in cameras:
-        return False
-    cam = cameras[(scene_id, im_id)]
-    return isinstance(cam, Mapping) and cam.get("depth") is not None
-
-
-def _load_depth(depth) -> np.ndarray:
-    d = depth() if callable(depth) else depth
-    d = np.asarray(d, dtype=np.float64)
-    if d.ndim != 2:
-        raise ValueError(f"depth image must be (H, W), got {d.shape}")
-    return d
-
-
-def _visib_fract(gt: Mapping) -> float:
-    v = gt.get("visib_fract")
-    return 1.0 if v is None else float(v)
 
 
 def gt_valid_mask(im_gts: Sequence[Mapping], im_targets: Mapping[int, Mapping], visib_gt_min=-1):
@@ -185,9 +126,9 @@ def gt_valid_mask(im_gts: Sequence[Mapping], im_targets: Mapping[int, Mapping], 
     valid = [False] * len(im_gts)
     if visib_gt_min >= 0:
         for gt_id, gt in enumerate(im_gts):
-            valid[gt_id] = int(gt["obj_id"]) in im_targets and _visib_fract(gt) >= visib_gt_min
+            valid[gt_id] = int(gt["obj_id"]) in im_targets and visib_fract(gt) >= visib_gt_min
         return valid
-    order = sorted(range(len(im_gts)), key=lambda g: _visib_fract(im_gts[g]), reverse=True)
+    order = sorted(range(len(im_gts)), key=lambda g: visib_fract(im_gts[g]), reverse=True)
     to_add = {o: int(t["inst_count"]) for o, t in im_targets.items()}
     for gt_id in order:
         o = int(im_gts[gt_id]["obj_id"])
@@ -198,242 +139,11 @@ def gt_valid_mask(im_gts: Sequence[Mapping], im_targets: Mapping[int, Mapping], 
 
 
 # --------------------------------------------------------------------------------------------
-# Errors (eval_calc_errors.py).
-# --------------------------------------------------------------------------------------------
-class _Pair(NamedTuple):
-    """One pre-selected estimate and one GT instance of the same object (mm)."""
-
-    R_e: np.ndarray  # (3, 3)
-    t_e: np.ndarray  # (3, 1)
-    R_g: np.ndarray  # (3, 3)
-    t_g: np.ndarray  # (3, 1)
-    gt_id: int  # the GT's index in its image (the key of the VSD GT-rendering cache)
-
-
-@dataclass
-class _Image:
-    """The per-image state of :func:`calc_errors`: only one image's depth and GT renderings are
-    held at a time."""
-
-    key: tuple[int, int]  # (scene_id, im_id)
-    depth: np.ndarray | None = None  # (H, W) test depth in mm, loaded on the first VSD target
-    gt_depths: dict = field(default_factory=dict)  # {gt_id: (H, W) rendered GT depth, mm}
-
-
-@dataclass
-class _Target:
-    """What the error functions need of one target's object and camera."""
-
-    obj_id: int
-    diameter: float  # mm
-    pts: np.ndarray | None  # (N, 3) model points, mm
-    syms: list | None  # [{'R' (3, 3), 't' (3, 1)}]; the identity alone for MSSD / MSPD if none
-    symmetric: bool  # 'ad': ADI if True, else ADD
-    K: np.ndarray | None  # (3, 3); MSPD and VSD only
-    image: _Image  # the target's image (VSD: its depth and the GT renderings)
-    render_depth: Callable | None  # VSD: render_depth(obj_id, R, t_mm, K, H, W) -> (H, W) mm
-    vsd_delta: float  # mm
-    vsd_taus: Sequence[float]
-    vsd_normalized_by_diameter: bool
-
-    def spheres_overlap(self, p: _Pair) -> bool:
-        """The bounding spheres of estimate and GT overlap: ``||t_e - t_g|| < diameter``."""
-        return float(np.linalg.norm(p.t_e - p.t_g)) < self.diameter
-
-
-def _error_vsd(p: _Pair, c: _Target) -> list:
-    """VSD per tau; 1 for every tau when the sphere projections (radius d / 2) do not overlap.
-    The GT rendering is cached per image (``c.image.gt_depths``)."""
-    if not misc.overlapping_sphere_projections(0.5 * c.diameter, p.t_e.squeeze(), p.t_g.squeeze()):
-        return [1.0] * len(c.vsd_taus)
-    depth_test = c.image.depth
-    H, W = depth_test.shape
-    if p.gt_id not in c.image.gt_depths:
-        c.image.gt_depths[p.gt_id] = np.asarray(
-            c.render_depth(c.obj_id, p.R_g, p.t_g, c.K, H, W), dtype=np.float64
-        )
-    return pose_error.vsd(
-        p.R_e, p.t_e, p.R_g, p.t_g, depth_test, c.K, c.vsd_delta, c.vsd_taus,
-        c.vsd_normalized_by_diameter, c.diameter,
-        lambda R, t, K_: c.render_depth(c.obj_id, R, t, K_, H, W),
-        cost_type="step", depth_gt=c.image.gt_depths[p.gt_id],
-    )  # fmt: skip
-
-
-def _error_mssd(p: _Pair, c: _Target) -> list:
-    """[MSSD] in mm; [inf] when the bounding spheres do not overlap."""
-    if not c.spheres_overlap(p):
-        return [np.inf]
-    return [pose_error.mssd(p.R_e, p.t_e, p.R_g, p.t_g, c.pts, c.syms)]
-
-
-def _error_mspd(p: _Pair, c: _Target) -> list:
-    """[MSPD] in px (no shortcut)."""
-    return [pose_error.mspd(p.R_e, p.t_e, p.R_g, p.t_g, c.K, c.pts, c.syms)]
-
-
-def _error_add(p: _Pair, c: _Target) -> list:
-    """[ADD] in mm; [inf] when the bounding spheres do not overlap."""
-    if not c.spheres_overlap(p):
-        return [np.inf]
-    return [pose_error.add(p.R_e, p.t_e, p.R_g, p.t_g, c.pts)]
-
-
-def _error_adi(p: _Pair, c: _Target) -> list:
-    """[ADI] in mm; [inf] when the bounding spheres do not overlap."""
-    if not c.spheres_overlap(p):
-        return [np.inf]
-    return [pose_error.adi(p.R_e, p.t_e, p.R_g, p.t_g, c.pts)]
-
-
-def _error_ad(p: _Pair, c: _Target) -> list:
-    """ADD(-S): :func:`_error_adi` for a ``symmetric`` model, else :func:`_error_add`."""
-    return _error_adi(p, c) if c.symmetric else _error_add(p, c)
-
-
-def _error_re(p: _Pair, c: _Target) -> list:
-    """[rotation error] in deg."""
-    return [pose_error.re(p.R_e, p.R_g)]
-
-
-def _error_te(p: _Pair, c: _Target) -> list:
-    """[translation error] in mm."""
-    return [pose_error.te(p.t_e, p.t_g)]
-
-
-# One function per error type, ``fn(pair, target) -> [e, ...]`` (raw, not normalized).
-_ERROR_FNS: dict[str, Callable[[_Pair, _Target], list]] = {
-    "vsd": _error_vsd,
-    "mssd": _error_mssd,
-    "mspd": _error_mspd,
-    "ad": _error_ad,
-    "add": _error_add,
-    "adi": _error_adi,
-    "re": _error_re,
-    "te": _error_te,
-}
-ERROR_TYPES = tuple(_ERROR_FNS)
-
-
-def _target_inputs(error_type: str, key: tuple, models: Mapping, cameras, image: _Image,
-                   **vsd) -> _Target:  # fmt: skip
-    """The :class:`_Target` of ``key`` = (scene_id, im_id, obj_id); for VSD, loads the depth of
-    ``image`` on its first target. ``vsd``: ``render_depth`` and the ``vsd_*`` settings."""
-    scene_id, im_id, obj_id = key
-    if obj_id not in models:
-        raise ValueError(f"no model for obj_id {obj_id}")
-    model = models[obj_id]
-    diameter = float(model["diameter"])
-    syms = model.get("syms")
-    if error_type in ("mssd", "mspd") and not syms:
-        syms = [{"R": np.eye(3), "t": np.zeros((3, 1))}]
-    K = None
-    if error_type in ("mspd", "vsd"):
-        K, depth_src = _camera(cameras, scene_id, im_id)
-    if error_type == "vsd":
-        if depth_src is None:
-            raise ValueError(f"VSD: no depth image for (scene {scene_id}, im {im_id})")
-        if image.depth is None:
-            image.depth = _load_depth(depth_src)
-    symmetric = bool(model.get("symmetric", False))
-    return _Target(obj_id, diameter, model.get("pts"), syms, symmetric, K, image, **vsd)
-
-
-def _estimate_errors(fn: Callable, est: Mapping, im_gts: Sequence[Mapping], target: _Target):
-    """``fn``'s errors of one estimate w.r.t. every GT of the target's object in its image:
-    ``({gt_id: [e, ...]}, {gt_id: visib_fract})``."""
-    R_e = misc.as_rotation(est["R"])
-    t_e = misc.as_translation(est["t"])
-    errs: dict[int, list[float]] = {}
-    visibs: dict[int, float] = {}
-    for gt_id, gt in enumerate(im_gts):
-        if int(gt["obj_id"]) != target.obj_id:
-            continue
-        pair = _Pair(R_e, t_e, misc.as_rotation(gt["R"]), misc.as_translation(gt["t"]), gt_id)
-        errs[gt_id] = [float(x) for x in fn(pair, target)]
-        visibs[gt_id] = _visib_fract(gt)
-    return errs, visibs
-
-
-def calc_errors(
-    error_type: str,
-    targets: Sequence[Mapping],
-    gts: Mapping,
-    estimates: Sequence[Mapping],
-    models: Mapping,
-    cameras: Mapping | None = None,
-    *,
-    n_top: int = -1,
-    render_depth: Callable | None = None,
-    vsd_delta: float = 15.0,
-    vsd_taus: Sequence[float] = BOP19_VSD_TAUS,
-    vsd_normalized_by_diameter: bool = True,
-    preselected: Mapping | None = None,
-) -> dict[tuple, list[dict]]:
-    """Raw errors (mm / px / deg, not normalized) of the pre-selected estimates, per target.
-
-    Returns ``{(scene_id, im_id, obj_id): [{'est_id', 'score', 'errors': {gt_id: [e, ...]},
-    'gt_visib_fracts': {gt_id: v}}, ...]}`` for every target (empty list: no estimate).
-    ``error_type``: 'vsd' (one element per tau; needs ``render_depth(obj_id, R, t_mm, K, H, W)``
-    and a depth image per camera), 'mssd', 'mspd' (needs cameras), 'ad' (ADI if the model is
-    ``symmetric`` else ADD), 'add', 'adi', 're', 'te'. ``est_id`` is the estimate's index in
-    ``estimates``.
-    """
-    if error_type not in ERROR_TYPES:
-        raise ValueError(f"unknown error type {error_type!r}; expected one of {ERROR_TYPES}")
-    if error_type == "vsd" and render_depth is None:
-        raise ValueError("VSD needs render_depth(obj_id, R, t_mm, K, H, W)")
-    if preselected is None:
-        preselected = preselect_estimates(estimates, targets, n_top)
-    fn = _ERROR_FNS[error_type]
-    vsd = dict(render_depth=render_depth, vsd_delta=vsd_delta, vsd_taus=vsd_taus,
-               vsd_normalized_by_diameter=vsd_normalized_by_diameter)  # fmt: skip
-
-    out: dict[tuple, list[dict]] = {}
-    image = None  # targets are processed image by image (see _Image)
-    for tgt in sorted(targets, key=_key):
-        key = _key(tgt)
-        ests = preselected.get(key, [])
-        out[key] = []
-        if not ests:
-            continue
-        if image is None or image.key != key[:2]:
-            image = _Image(key[:2])
-        im_gts = _image_gts(gts, *key[:2])
-        target = _target_inputs(error_type, key, models, cameras, image, **vsd)
-        for est_id, est in ests:
-            errs, visibs = _estimate_errors(fn, est, im_gts, target)
-            out[key].append(
-                {"est_id": est_id, "score": float(est["score"]), "errors": errs,
-                 "gt_visib_fracts": visibs}
-            )  # fmt: skip
-    return out
-
-
-def normalize_errors(errs: Mapping, error_type: str, models: Mapping, image_width: float = 640.0):
-    """BOP's normalization before thresholding: MSSD / AD / ADD / ADI divided by the diameter,
-    MSPD multiplied by ``640 / image_width``; other errors unchanged. Returns a new dict."""
-    out = {}
-    for key, lst in errs.items():
-        obj_id = key[2]
-        if error_type in ("mssd", "ad", "add", "adi"):
-            f = 1.0 / float(models[obj_id]["diameter"])
-        elif error_type == "mspd":
-            f = 640.0 / float(image_width)
-        else:
-            f = 1.0
-        out[key] = [
-            {**e, "errors": {g: [f * x for x in v] for g, v in e["errors"].items()}} for e in lst
-        ]
-    return out
-
-
-# --------------------------------------------------------------------------------------------
 # Matching and recall (eval_calc_scores.py, score.calc_localization_scores).
 # --------------------------------------------------------------------------------------------
 def _valid_masks(targets, gts, visib_gt_min):
     by_im = _targets_by_image(targets)
-    return {im: gt_valid_mask(_image_gts(gts, *im), tg, visib_gt_min) for im, tg in by_im.items()}
+    return {im: gt_valid_mask(image_gts(gts, *im), tg, visib_gt_min) for im, tg in by_im.items()}
 
 
 def _element(errs: Mapping, idx: int | None):
@@ -576,7 +286,7 @@ def add_s_recall(
     out["num_targets"] = len(per_target)
     out["num_estimates"] = int(sum(num_est_obj.values()))
     per_object = {}
-    for o in sorted({_key(t)[2] for t in targets}):
+    for o in sorted({target_key(t)[2] for t in targets}):
         d = {_th_key(th): float(r["obj_recalls"].get(o, 0.0)) for th, r in res_th.items()}
         errs_o = [p["error"] for p in per_target if p["obj_id"] == o]
         d["add_s_auc"] = auc_posecnn(errs_o, auc_max_mm)
@@ -595,7 +305,7 @@ def _vsd_unavailable_reason(targets, preselected, cameras, render_depth) -> str 
     if render_depth is None:
         return "VSD not computed: no render_depth callable given; ar is the mean of ar_mssd and ar_mspd"
     missing = sorted(
-        {(s, i) for (s, i, o), ests in preselected.items() if ests and not _has_depth(cameras, s, i)}
+        {(s, i) for (s, i, o), ests in preselected.items() if ests and not has_depth(cameras, s, i)}
     )
     if missing:
         return (
@@ -706,7 +416,7 @@ def evaluate_split(
     notes: list[str] = []
     preselected = preselect_estimates(estimates, targets, n_top)
     valid = _valid_masks(targets, gts, visib_gt_min)
-    obj_ids = sorted({_key(t)[2] for t in targets})
+    obj_ids = sorted({target_key(t)[2] for t in targets})
     common = dict(n_top=n_top, preselected=preselected)
     inputs = (targets, gts, estimates, models, cameras)
     # MSSD.

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from mrpe_dr.metrics import misc, pose_error, visibility
-from mrpe_dr.metrics.scores import BOP19_VSD_TAUS
+from mrpe_dr.metrics.errors import BOP19_VSD_TAUS
 
 from metrics_testlib import (
     H_DEFAULT,

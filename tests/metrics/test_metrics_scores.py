@@ -12,13 +12,12 @@ from mrpe_dr.metrics.scores import (
     BOP19_MSPD_THS,
     BOP19_MSSD_THS,
     BOP19_VSD_CORRECT_THS,
-    BOP19_VSD_TAUS,
     add_s_recall,
     auc_posecnn,
-    calc_errors,
     evaluate_split,
     gt_valid_mask,
 )
+from mrpe_dr.metrics.errors import BOP19_VSD_TAUS, calc_errors
 
 from metrics_testlib import (
     H_DEFAULT,
@@ -287,7 +286,7 @@ def test_targets_without_estimates_fail_and_add_s_recall_alone():
 
 
 def test_error_functions_alone():
-    from mrpe_dr.metrics.scores import ERROR_TYPES, _ERROR_FNS, _Image, _Pair, _Target
+    from mrpe_dr.metrics.errors import ERROR_TYPES, _ERROR_FNS, _Image, _Pair, _Target
 
     assert ERROR_TYPES == ("vsd", "mssd", "mspd", "ad", "add", "adi", "re", "te")
     m = MODELS[2]
