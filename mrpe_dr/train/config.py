@@ -84,6 +84,11 @@ class OptimConfig:
     """Final learning rate of the cosine, relative to lr."""
     grad_clip: float = 10.0
     """Clip the gradient norm to this (0: off)."""
+    fused: bool = True
+    """AdamW's fused kernel (torch's ``fused=True``: one vectorised pass per tensor instead of a
+    dozen element-wise ops): the same update up to float rounding; on 2 CPU cores 11 instead of
+    29 ms per bench-lm step (~1 % of the step). False: torch's default implementation. A
+    resumed run may change it."""
     extractor_warmup: float = field(default=0.0, metadata={"min": 0.0, "max": 1.0})
     """Share of training (of `steps`, or of the time budget) that trains the extractor alone on
     the feature losses lambda (L_G + L_E + L_M) before the joint training; the pose heads are
@@ -144,5 +149,5 @@ class TrainConfig:
 
 RESUMABLE_KEYS = ("out", "resume", "progress", "threads", "device", "variant", "log_every",
                   "ckpt_every", "snapshot_every", "optim.steps", "optim.time_budget_min",
-                  "data.num_workers", "data.image_cache_mb")
+                  "optim.fused", "data.num_workers", "data.image_cache_mb")
 """Config keys that a resumed run may change (the rest is the run's identity, in run.json)."""

@@ -35,7 +35,21 @@ from .config import RESUMABLE_KEYS, TrainConfig
 from .log import append_jsonl, last_logged_step, plot_log, truncate_log
 from .schedule import OCCLUSION_SEED_STRIDE, StepSampler, lr_factor, lr_lambda
 
-__all__ = ["Trainer", "freeze_batchnorm", "sigterm_as_interrupt"]
+__all__ = ["Trainer", "freeze_batchnorm", "set_adamw_fused", "sigterm_as_interrupt"]
+
+
+def set_adamw_fused(opt: torch.optim.Optimizer, fused: bool) -> None:
+    """Switch ``opt`` (AdamW) to torch's fused kernel, or back to its default implementation.
+
+    Set on every parameter group, after construction and after ``load_state_dict`` (which puts
+    back the saved groups' choice). The fused kernel is used only where torch has one for every
+    parameter's device and dtype (CPU and CUDA floats); elsewhere the default stays.
+    """
+    ok = fused and all(p.is_floating_point() and p.device.type in ("cpu", "cuda")
+                       for g in opt.param_groups for p in g["params"])
+    for g in opt.param_groups:
+        g["fused"] = True if ok else None
+        g["foreach"] = None
 
 
 @contextmanager
@@ -195,6 +209,7 @@ class Trainer:
         cfg = self.cfg
         self.opt = torch.optim.AdamW(self.model.parameters(), lr=cfg.optim.lr,
                                      weight_decay=cfg.optim.weight_decay)
+        set_adamw_fused(self.opt, cfg.optim.fused)
         self.sched = torch.optim.lr_scheduler.LambdaLR(self.opt, lr_lambda(cfg.optim))
         self.step = 0
         self.train_time = 0.0  # summed step wall time (s), kept in the checkpoint
@@ -230,6 +245,7 @@ class Trainer:
                               f"{self.obj_ids}; use another `out` or resume=false")
         self.model.load_state_dict(ck["model"])
         self.opt.load_state_dict(ck["optimizer"])
+        set_adamw_fused(self.opt, self.cfg.optim.fused)  # the saved groups carry the old choice
         self.sched.load_state_dict(ck["scheduler"])
         self.step = int(ck["step"])
         self.train_time = float(ck.get("train_time_s", 0.0))

@@ -62,6 +62,7 @@ def test_ctrl_c_writes_the_checkpoint_of_its_step_and_the_resume_is_exact(
     resumed = _trainer(train_ds, train_refs, out)
     resumed.run()
     assert resumed.step == 4
+    assert resumed.opt.param_groups[0]["fused"] is True  # optim.fused survives the resume
     for k, v in resumed.model.state_dict().items():
         assert torch.allclose(v, ref[k], atol=1e-6, rtol=1e-5), k
     assert _logged_steps(out) == [2, 3, 4]
