@@ -1,18 +1,12 @@
 """The decoded-image cache of QueryCropDataset: the same items as without it, bounded in size."""
 
-import sys
-from pathlib import Path
-
 import pytest
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "eval"))
-from eval_testlib import build_tiny_dataset  # noqa: E402
-
 
 @pytest.fixture(scope="module")
-def ds_root(tmp_path_factory):
-    return build_tiny_dataset(tmp_path_factory.mktemp("cache_bop"))["root"]
+def ds_root(tiny_ds):
+    return tiny_ds["root"]
 
 
 def test_cache_gives_the_same_items_and_stays_in_budget(ds_root):

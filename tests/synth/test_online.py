@@ -175,8 +175,7 @@ def test_clear_errors(online_ds, tmp_path):
 
 def test_training_with_online_crops(online_ds, tmp_path):
     """Three training steps on online crops: finite losses, and the run resumes."""
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "eval"))
-    from eval_testlib import build_tiny_refs
+    from eval_testlib import build_tiny_refs  # tests/eval, on the path by tests/conftest.py
 
     from mrpe_dr.train import TrainConfig, Trainer
 

@@ -26,8 +26,8 @@ def test_scale_widths():
     assert w["widths"] == (64, 128, 192, 256) and w["decoder_widths"][-1] == 96
 
 
-def test_fit_run_and_table(train_ds, tmp_path, capsys):
-    args = ["--dataset", str(train_ds["root"]), "--per-object", "2", "--steps", "4", "--batch", "2",
+def test_fit_run_and_table(tiny_ds, tmp_path, capsys):
+    args = ["--dataset", str(tiny_ds["root"]), "--per-object", "2", "--steps", "4", "--batch", "2",
             "--eval-every", "2", "--width", "0.25", "--out", str(tmp_path)]
     assert ft.main(["--name", "shared"] + args) == 0
     assert ft.main(["--name", "tail", "--mode", "tail", "--aug"] + args) == 0
@@ -56,8 +56,8 @@ def _log(out, name):
     return rows
 
 
-def test_resume_equals_straight_run(train_ds, tmp_path, monkeypatch):
-    root, out = train_ds["root"], tmp_path / "fit"
+def test_resume_equals_straight_run(tiny_ds, tmp_path, monkeypatch):
+    root, out = tiny_ds["root"], tmp_path / "fit"
     assert ft.main(_argv(root, out, "straight")) == 0
 
     calls = {"n": 0}
@@ -90,8 +90,8 @@ def test_resume_equals_straight_run(train_ds, tmp_path, monkeypatch):
     assert json.loads((out / "resumed" / "result.json").read_text())["l1"] == res["l1"]
 
 
-def test_resume_with_other_arguments_is_refused(train_ds, tmp_path):
-    root, out = train_ds["root"], tmp_path / "fit"
+def test_resume_with_other_arguments_is_refused(tiny_ds, tmp_path):
+    root, out = tiny_ds["root"], tmp_path / "fit"
     assert ft.main(_argv(root, out, "run")) == 0
     with pytest.raises(SystemExit, match="--per-object 2, not 3"):
         ft.main(_argv(root, out, "run", per_object=3))

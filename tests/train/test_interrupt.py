@@ -44,22 +44,22 @@ def _ctrl_c_at(monkeypatch, step: int, inside_update: bool = False) -> None:
 
 
 def test_ctrl_c_writes_the_checkpoint_of_its_step_and_the_resume_is_exact(
-        train_ds, train_refs, tmp_path, monkeypatch, capsys):
-    full = _trainer(train_ds, train_refs, tmp_path / "full")
+        tiny_ds, tiny_refs, tmp_path, monkeypatch, capsys):
+    full = _trainer(tiny_ds, tiny_refs, tmp_path / "full")
     full.run()
     ref = {k: v.clone() for k, v in full.model.state_dict().items()}
 
     out = tmp_path / "stopped"
     _ctrl_c_at(monkeypatch, 3)  # between checkpoints (ckpt_every=2) and log lines (log_every=2)
     with pytest.raises(KeyboardInterrupt):
-        _trainer(train_ds, train_refs, out).run()
+        _trainer(tiny_ds, tiny_refs, out).run()
     assert f"interrupted at step 3; wrote {out / 'last.pt'}" in capsys.readouterr().err
     assert load_checkpoint(out / "last.pt")["step"] == 3  # not the step-2 checkpoint
     assert _logged_steps(out) == [2, 3]  # the log line of the step it stopped at
     monkeypatch.undo()
 
     torch.manual_seed(999)  # the global RNG must not matter
-    resumed = _trainer(train_ds, train_refs, out)
+    resumed = _trainer(tiny_ds, tiny_refs, out)
     resumed.run()
     assert resumed.step == 4
     assert resumed.opt.param_groups[0]["fused"] is True  # optim.fused survives the resume
@@ -69,11 +69,11 @@ def test_ctrl_c_writes_the_checkpoint_of_its_step_and_the_resume_is_exact(
 
 
 def test_ctrl_c_inside_the_weight_update_keeps_the_last_checkpoint(
-        train_ds, train_refs, tmp_path, monkeypatch, capsys):
+        tiny_ds, tiny_refs, tmp_path, monkeypatch, capsys):
     """Half a step is not a state to resume from: the previous checkpoint stays."""
     out = tmp_path / "half"
     _ctrl_c_at(monkeypatch, 2, inside_update=True)
-    tr = _trainer(train_ds, train_refs, out)
+    tr = _trainer(tiny_ds, tiny_refs, out)
     with pytest.raises(KeyboardInterrupt):
         tr.run()
     assert tr.updates_done() is None
@@ -82,7 +82,7 @@ def test_ctrl_c_inside_the_weight_update_keeps_the_last_checkpoint(
     assert _logged_steps(out) == [2]
 
 
-def test_sigterm_writes_the_checkpoint_of_its_step(train_ds, train_refs, tmp_path, monkeypatch,
+def test_sigterm_writes_the_checkpoint_of_its_step(tiny_ds, tiny_refs, tmp_path, monkeypatch,
                                                    capsys):
     """``kill`` (SIGTERM) stops training as Ctrl-C does: the checkpoint of the step it was at,
     not the last periodic one; the process's SIGTERM handler is restored afterwards."""
@@ -104,7 +104,7 @@ def test_sigterm_writes_the_checkpoint_of_its_step(train_ds, train_refs, tmp_pat
     out = tmp_path / "killed"
     try:
         with pytest.raises(KeyboardInterrupt):
-            _trainer(train_ds, train_refs, out).run()
+            _trainer(tiny_ds, tiny_refs, out).run()
         assert f"interrupted at step 3; wrote {out / 'last.pt'}" in capsys.readouterr().err
         assert load_checkpoint(out / "last.pt")["step"] == 3  # ckpt_every=2: not the step-2 one
         assert not reached and signal.getsignal(signal.SIGTERM) is fallback

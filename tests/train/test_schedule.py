@@ -27,14 +27,14 @@ def test_lr_factor_hand_worked():
     assert lr_factor(cfg, 500, time_frac=2.0) == pytest.approx(0.01)  # clamped
 
 
-def _trainer(train_ds, train_refs, out, extra):
-    cfg = load_config(TrainConfig, None, [f"out={out}", f"data.dataset={train_ds['root']}",
-                                          f"data.refs={train_refs}"] + TINY + list(extra))
+def _trainer(tiny_ds, tiny_refs, out, extra):
+    cfg = load_config(TrainConfig, None, [f"out={out}", f"data.dataset={tiny_ds['root']}",
+                                          f"data.refs={tiny_refs}"] + TINY + list(extra))
     return Trainer(cfg)
 
 
-def test_extractor_warmup_trains_only_the_extractor(train_ds, train_refs, tmp_path):
-    tr = _trainer(train_ds, train_refs, tmp_path / "w", [
+def test_extractor_warmup_trains_only_the_extractor(tiny_ds, tiny_refs, tmp_path):
+    tr = _trainer(tiny_ds, tiny_refs, tmp_path / "w", [
         "optim.steps=4", "optim.batch_size=2", "optim.extractor_warmup=0.5", "optim.warmup_steps=0",
         "log_every=1", "ckpt_every=100"])
     heads0 = {k: v.clone() for k, v in tr.model.state_dict().items() if k.startswith(("multi_head", "single_head"))}
@@ -53,7 +53,7 @@ def test_extractor_warmup_trains_only_the_extractor(train_ds, train_refs, tmp_pa
     assert parts["pose_candidates"] > 0 and parts["pose_refined"] > 0
 
 
-def test_time_budget_stops_and_is_kept_in_the_checkpoint(train_ds, train_refs, tmp_path):
+def test_time_budget_stops_and_is_kept_in_the_checkpoint(tiny_ds, tiny_refs, tmp_path):
     # a fake clock: every step takes exactly 6 s, the budget is 0.5 min = 5 steps
     clock = {"t": 0.0}
 
@@ -64,7 +64,7 @@ def test_time_budget_stops_and_is_kept_in_the_checkpoint(train_ds, train_refs, t
     extra = ["optim.steps=1000", "optim.batch_size=2", "optim.time_budget_min=0.5",
              "optim.warmup_steps=0", "optim.min_lr_ratio=0.0", "log_every=1", "ckpt_every=100",
              "model.n_iters_train=0"]
-    tr = _trainer(train_ds, train_refs, out, extra)
+    tr = _trainer(tiny_ds, tiny_refs, out, extra)
     tr.clock = fake
     tr.run()
     assert tr.step == 5 and tr.train_time == pytest.approx(30.0)
@@ -78,14 +78,14 @@ def test_time_budget_stops_and_is_kept_in_the_checkpoint(train_ds, train_refs, t
     from mrpe_dr.checkpoint import load_checkpoint
     assert load_checkpoint(out / "last.pt")["train_time_s"] == pytest.approx(30.0)
     # a resumed run with a larger budget continues from the spent time
-    tr2 = _trainer(train_ds, train_refs, out, extra[:2] + ["optim.time_budget_min=0.7"] + extra[3:])
+    tr2 = _trainer(tiny_ds, tiny_refs, out, extra[:2] + ["optim.time_budget_min=0.7"] + extra[3:])
     tr2.clock = fake
     tr2.run()
     assert tr2.step == 7 and tr2.train_time == pytest.approx(42.0)
 
 
-def test_pe_curriculum_weights_follow_the_progress(train_ds, train_refs, tmp_path):
-    tr = _trainer(train_ds, train_refs, tmp_path / "c", [
+def test_pe_curriculum_weights_follow_the_progress(tiny_ds, tiny_refs, tmp_path):
+    tr = _trainer(tiny_ds, tiny_refs, tmp_path / "c", [
         "optim.steps=10", "loss.pe_curriculum=0.5"])  # TINY: n_freqs 3, 2 ramped slots of 0.25
     tr.step = 0
     assert tr.feature_weights().tolist() == [1.0] * 6 + [0.0] * 12
@@ -93,18 +93,18 @@ def test_pe_curriculum_weights_follow_the_progress(train_ds, train_refs, tmp_pat
     assert tr.feature_weights().tolist() == pytest.approx([1.0] * 12 + [0.6] * 6)
     tr.step = 5
     assert tr.feature_weights().tolist() == [1.0] * 18
-    plain = _trainer(train_ds, train_refs, tmp_path / "p", ["optim.steps=10"])
+    plain = _trainer(tiny_ds, tiny_refs, tmp_path / "p", ["optim.steps=10"])
     assert plain.feature_weights() is None
 
 
-def test_sym_canonical_renders_the_feature_target_at_the_canonical_pose(train_ds, train_refs, tmp_path):
+def test_sym_canonical_renders_the_feature_target_at_the_canonical_pose(tiny_ds, tiny_refs, tmp_path):
     """loss.sym_canonical: the ground-truth features of the symmetric object (2, a continuous
     symmetry about z) are rendered at the member of its symmetry class closest to the identity, those
     of the asymmetric one at its pose; off, at the ground-truth pose."""
     from mrpe_dr.geometry import canonical_symmetric_pose
 
     for on in (False, True):
-        tr = _trainer(train_ds, train_refs, tmp_path / f"s{on}", [
+        tr = _trainer(tiny_ds, tiny_refs, tmp_path / f"s{on}", [
             "optim.steps=4", "optim.batch_size=4", "optim.warmup_steps=0", "log_every=1",
             "ckpt_every=100", f"loss.sym_canonical={str(on).lower()}"])
         seen = []

@@ -36,9 +36,9 @@ def test_step_sampler_is_a_pure_function_of_step():
         assert not {i for i, _ in x} & {i for i, _ in y}
 
 
-def test_overfit_few_samples(train_ds, train_refs, tmp_path):
+def test_overfit_few_samples(tiny_ds, tiny_refs, tmp_path):
     """A few hundred steps on 4 samples: grid loss near zero, refined poses within 0.1 d."""
-    cfg = _cfg(train_ds, train_refs, tmp_path / "run", [
+    cfg = _cfg(tiny_ds, tiny_refs, tmp_path / "run", [
         "data.obj_ids=[1]", "data.max_samples=4", "aug.occlusion=false", "aug.dzi=false",
         "aug.color=false", "optim.steps=300", "optim.batch_size=4", "optim.lr=1e-3",
         "optim.warmup_steps=10", "log_every=50", "ckpt_every=1000"])
@@ -56,7 +56,7 @@ def test_overfit_few_samples(train_ds, train_refs, tmp_path):
         out = tr.model(batch["image"], batch["obj_index"], batch["K"], tr.refs,
                        render_fn=tr.render, n_iters=2)
     from mrpe_dr.data import bop
-    pts = torch.tensor(bop.load_model(train_ds["root"], 1)["pts"], dtype=torch.float32)
+    pts = torch.tensor(bop.load_model(tiny_ds["root"], 1)["pts"], dtype=torch.float32)
     d = float(tr.diameters[0])
     for k in range(len(batch["R"])):
         p_e = pts @ out["R"][k].T + out["t"][k]
@@ -71,15 +71,15 @@ class _Kill(Exception):
     pass
 
 
-def test_resume_after_kill_matches_uninterrupted(train_ds, train_refs, tmp_path, monkeypatch):
+def test_resume_after_kill_matches_uninterrupted(tiny_ds, tiny_refs, tmp_path, monkeypatch):
     extra = ["optim.steps=6", "optim.batch_size=3", "ckpt_every=3", "log_every=1",
              "aug.occlusion_prob=1.0", "snapshot_every=2"]
     torch.manual_seed(123)
-    full = Trainer(_cfg(train_ds, train_refs, tmp_path / "full", extra))
+    full = Trainer(_cfg(tiny_ds, tiny_refs, tmp_path / "full", extra))
     full.run()
     ref = {k: v.clone() for k, v in full.model.state_dict().items()}
 
-    killed = Trainer(_cfg(train_ds, train_refs, tmp_path / "killed", extra))
+    killed = Trainer(_cfg(tiny_ds, tiny_refs, tmp_path / "killed", extra))
     orig = Trainer.train_step
 
     def dying(self, batch):
@@ -91,7 +91,7 @@ def test_resume_after_kill_matches_uninterrupted(train_ds, train_refs, tmp_path,
         killed.run()
     monkeypatch.setattr(Trainer, "train_step", orig)
     torch.manual_seed(999)  # the global RNG must not matter
-    resumed = Trainer(_cfg(train_ds, train_refs, tmp_path / "killed", extra))
+    resumed = Trainer(_cfg(tiny_ds, tiny_refs, tmp_path / "killed", extra))
     resumed.run()
     assert resumed.step == 6
     for k, v in resumed.model.state_dict().items():
@@ -114,7 +114,7 @@ def test_resume_after_kill_matches_uninterrupted(train_ds, train_refs, tmp_path,
     # resuming with the other pose-head activation would load the weights into different maths:
     # the run identity refuses it
     from mrpe_dr.config import ConfigError
-    other = Trainer(_cfg(train_ds, train_refs, tmp_path / "killed",
+    other = Trainer(_cfg(tiny_ds, tiny_refs, tmp_path / "killed",
                          extra + ["optim.steps=8", "model.head.fc_activation=relu"]))
     with pytest.raises(ConfigError, match="fc_activation"):
         other.run()
@@ -132,11 +132,11 @@ torch.save(dict(tr.model.named_parameters()), sys.argv[1] + f"/rank{tr.rank}.pt"
 """
 
 
-def test_two_process_gloo_keeps_replicas_identical(train_ds, train_refs, tmp_path):
+def test_two_process_gloo_keeps_replicas_identical(tiny_ds, tiny_refs, tmp_path):
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
-    args = [f"out={tmp_path / 'ddp'}", f"data.dataset={train_ds['root']}", f"data.refs={train_refs}",
+    args = [f"out={tmp_path / 'ddp'}", f"data.dataset={tiny_ds['root']}", f"data.refs={tiny_refs}",
             "optim.steps=3", "optim.batch_size=2", "ckpt_every=3", "threads=1"] + TINY
     procs = []
     for rank in range(2):
@@ -150,7 +150,7 @@ def test_two_process_gloo_keeps_replicas_identical(train_ds, train_refs, tmp_pat
     b = torch.load(tmp_path / "rank1.pt")
     # parameters (not BatchNorm running stats: DDP broadcasts those from rank 0 at every forward,
     # and rank 0 writes the checkpoint)
-    init = dict(Trainer(_cfg(train_ds, train_refs, tmp_path / "init", ["optim.steps=1"])).model.named_parameters())
+    init = dict(Trainer(_cfg(tiny_ds, tiny_refs, tmp_path / "init", ["optim.steps=1"])).model.named_parameters())
     moved = False
     for k in a:
         assert torch.equal(a[k], b[k]), k
@@ -160,13 +160,13 @@ def test_two_process_gloo_keeps_replicas_identical(train_ds, train_refs, tmp_pat
 
 
 @pytest.mark.parametrize("train", [False, True])
-def test_dataset_crop_matches_render_at_crop_K(train_ds, train, tmp_path):
+def test_dataset_crop_matches_render_at_crop_K(tiny_ds, train, tmp_path):
     """The 64x64 crop K of an item renders the object exactly where its cropped mask is."""
     from mrpe_dr.data.dataset import QueryCropDataset, collate
 
-    ds = QueryCropDataset(train_ds["root"], "train_pbr", [1, 2], train=train, min_visib_fract=0.9)
+    ds = QueryCropDataset(tiny_ds["root"], "train_pbr", [1, 2], train=train, min_visib_fract=0.9)
     b = collate([ds[(i, 0)] for i in range(len(ds))])
-    r = train_ds["renderer"].render(b["obj_id"], b["R"], b["t"], b["K"], 64, 64)
+    r = tiny_ds["renderer"].render(b["obj_id"], b["R"], b["t"], b["K"], 64, 64)
     inter = (r["mask"] * b["mask_visib"]).sum((1, 2, 3))
     union = ((r["mask"] + b["mask_visib"]) > 0).float().sum((1, 2, 3))
     assert (inter / union).min() > 0.9
@@ -175,10 +175,10 @@ def test_dataset_crop_matches_render_at_crop_K(train_ds, train, tmp_path):
     assert ((down > 0.5).float() - b["mask_visib"]).abs().mean() < 0.02
 
 
-def test_log_has_grad_norm_and_unweighted_frequency_losses(train_ds, train_refs, tmp_path):
+def test_log_has_grad_norm_and_unweighted_frequency_losses(tiny_ds, tiny_refs, tmp_path):
     import json
 
-    cfg = _cfg(train_ds, train_refs, tmp_path / "run", [
+    cfg = _cfg(tiny_ds, tiny_refs, tmp_path / "run", [
         "optim.steps=2", "optim.batch_size=2", "log_every=1", "loss.pe_freq_weights=[1,0,0]"])
     Trainer(cfg).run()
     rows = [json.loads(line) for line in (tmp_path / "run" / "log.jsonl").read_text().splitlines()]
@@ -189,13 +189,13 @@ def test_log_has_grad_norm_and_unweighted_frequency_losses(train_ds, train_refs,
         assert r["L_G_f2"] > 0
 
 
-def test_init_from_a_shared_run_expands_into_per_object_parts(train_ds, train_refs, tmp_path):
+def test_init_from_a_shared_run_expands_into_per_object_parts(tiny_ds, tiny_refs, tmp_path):
     from mrpe_dr.config import ConfigError
 
     base = ["optim.steps=1", "optim.batch_size=2", "ckpt_every=1"]
-    shared = Trainer(_cfg(train_ds, train_refs, tmp_path / "shared", base))
+    shared = Trainer(_cfg(tiny_ds, tiny_refs, tmp_path / "shared", base))
     shared.run()
-    warm = Trainer(_cfg(train_ds, train_refs, tmp_path / "tail", base + [
+    warm = Trainer(_cfg(tiny_ds, tiny_refs, tmp_path / "tail", base + [
         "model.extractor.per_object=tail", f"init_from={tmp_path / 'shared' / 'last.pt'}"]))
     warm.init_weights(tmp_path / "shared" / "last.pt")
     sd, ref = warm.model.state_dict(), shared.model.state_dict()
@@ -203,14 +203,14 @@ def test_init_from_a_shared_run_expands_into_per_object_parts(train_ds, train_re
         assert torch.equal(sd[f"extractor.parts.{o}.out.weight"], ref["extractor.out.weight"])
     heads = [k for k in ref if k.startswith(("multi_head.", "single_head."))]
     assert heads and all(torch.equal(sd[k], ref[k]) for k in heads)
-    wrong = Trainer(_cfg(train_ds, train_refs, tmp_path / "wide", base + [
+    wrong = Trainer(_cfg(tiny_ds, tiny_refs, tmp_path / "wide", base + [
         "model.extractor.decoder_widths=[16,16,16,16,16,24]"]))
     with pytest.raises(ConfigError, match="init_from"):
         wrong.init_weights(tmp_path / "shared" / "last.pt")
 
 
-def test_heads_detach_features_keeps_pose_losses_off_the_extractor(train_ds, train_refs, tmp_path):
-    cfg = _cfg(train_ds, train_refs, tmp_path / "run", [
+def test_heads_detach_features_keeps_pose_losses_off_the_extractor(tiny_ds, tiny_refs, tmp_path):
+    cfg = _cfg(tiny_ds, tiny_refs, tmp_path / "run", [
         "optim.steps=1", "optim.batch_size=2", "model.heads_detach_features=true"])
     tr = Trainer(cfg)
     batch = next(iter(tr.loader(0)))

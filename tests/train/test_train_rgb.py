@@ -8,7 +8,6 @@ import shutil
 
 import numpy as np
 import pytest
-import torch
 
 from mrpe_dr.config import load_config
 from mrpe_dr.data import bop
@@ -18,10 +17,10 @@ from test_train import TINY
 
 
 @pytest.fixture(scope="module")
-def coloured_ds(train_ds, tmp_path_factory):
+def coloured_ds(tiny_ds, tmp_path_factory):
     """The tiny dataset with vertex colours in its models (colour = normalized position)."""
     root = tmp_path_factory.mktemp("rgb_bop") / "ds"
-    shutil.copytree(train_ds["root"], root)
+    shutil.copytree(tiny_ds["root"], root)
     for o in (1, 2):
         m = bop.read_ply(bop.model_path(root, o))
         v = m["pts"]
@@ -35,8 +34,8 @@ def _cfg(root, refs, out, extra=()):
                                            "model.extractor.feature=rgb"] + TINY + list(extra))
 
 
-def test_rgb_training_targets_estimator_and_feature_report(coloured_ds, train_refs, tmp_path):
-    cfg = _cfg(coloured_ds, train_refs, tmp_path / "run", ["optim.steps=2", "optim.batch_size=2",
+def test_rgb_training_targets_estimator_and_feature_report(coloured_ds, tiny_refs, tmp_path):
+    cfg = _cfg(coloured_ds, tiny_refs, tmp_path / "run", ["optim.steps=2", "optim.batch_size=2",
                                                             "log_every=1", "ckpt_every=1"])
     tr = Trainer(cfg)
     assert tr.refs.color is not None and tr.refs.color.shape[2] == 3
@@ -76,6 +75,6 @@ def test_rgb_training_targets_estimator_and_feature_report(coloured_ds, train_re
     assert math.isnan(rep["all"]["coord_err_mm"]) and 0 <= rep["all"]["rgb_l1"] <= 2
 
 
-def test_rgb_needs_coloured_models(train_ds, train_refs, tmp_path):
+def test_rgb_needs_coloured_models(tiny_ds, tiny_refs, tmp_path):
     with pytest.raises(bop.BopError, match="needs vertex colours"):
-        Trainer(_cfg(train_ds["root"], train_refs, tmp_path / "run"))
+        Trainer(_cfg(tiny_ds["root"], tiny_refs, tmp_path / "run"))

@@ -1,5 +1,7 @@
-"""Fixtures of the shipped-model tests: the tiny BOP dataset, references and untrained checkpoint
-of the eval tests (``tests/eval/eval_testlib.py``)."""
+"""Fixtures shared by the test packages, built once per session: the tiny BOP dataset of
+``tests/eval/eval_testlib.py`` (two objects; a test and a train_pbr split), its references and
+an untrained checkpoint. Tests that break a dataset work on a copy (``ds_copy`` in
+``tests/robustness``)."""
 
 import sys
 from pathlib import Path
@@ -8,7 +10,7 @@ import mrpe_dr  # noqa: F401
 
 import pytest
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "eval"))
+sys.path.insert(0, str(Path(__file__).resolve().parent / "eval"))
 from eval_testlib import build_tiny_dataset, build_tiny_refs, make_checkpoint  # noqa: E402
 
 
