@@ -273,11 +273,19 @@ def _picture_row(image: torch.Tensor, f: dict, k: int, mk: torch.Tensor, o: int,
 
 
 def _agg(rows: dict) -> dict:
-    """Means over an object's instances (element-wise for the per-frequency lists)."""
+    """Means over an object's instances (element-wise for the per-frequency lists), and the
+    spread of the coarse error over them: ``coarse_p10`` / ``coarse_p90``, the 10th / 90th
+    percentile of the per-instance error decoded from 2^0 alone (% d). A narrow spread far from
+    0 says every crop is learnt equally little; a low p10 beside a high p90, that some crops are
+    right and others wrong (hard crops, flips)."""
     out = {"n": len(rows.get("coord_err_mm", []))}
     for key, v in rows.items():
         a = np.asarray(v, dtype=np.float64)
         out[key] = np.round(a.mean(axis=0), 4).tolist() if a.ndim > 1 else round(float(a.mean()), 3)
+    if rows.get("coord_err_rel_by_k"):
+        coarse = np.asarray(rows["coord_err_rel_by_k"], dtype=np.float64)[:, 0]
+        out["coarse_p10"], out["coarse_p90"] = (round(float(np.percentile(coarse, q)), 2)
+                                                for q in (10, 90))
     return out
 
 
@@ -384,7 +392,7 @@ def _per_object_lines(rep: dict) -> list[str]:
     if "pe_l1" in a:
         head += " PE L1 2^0.. (predicting 0) |"
     if "coord_err_rel_by_k" in a:
-        head += " coord err coarse / gated / full (% d) |"
+        head += " coord err coarse / gated / full (% d) | coarse p10 - p90 |"
     if code:
         head += f" live code dims (of {code['code_dims']}) |"
     if dead:
@@ -401,6 +409,8 @@ def _per_object_lines(rep: dict) -> list[str]:
         if "coord_err_rel_by_k" in a:
             row += (f" {r['coord_err_rel_by_k'][0]:.1f} / {r['coord_err_rel_gated']:.1f} / "
                     f"{r['coord_err_rel']:.1f} |")
+            row += (f" {r['coarse_p10']:.1f} - {r['coarse_p90']:.1f} |" if "coarse_p10" in r
+                    else " - |")  # reports written before the spread was recorded
         if code:
             c = code["live_code_dims"]
             row += f" {c[j] if j < len(c) else '-'} |"

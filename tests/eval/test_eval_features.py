@@ -156,6 +156,21 @@ def test_decode_by_k_and_gate_see_an_unlearnt_frequency(tiny_ds, tiny_ckpt, monk
     # the gate (amplitude 0.2 < 0.5) drops the finest frequency: as good as k = 2
     assert a["coord_err_rel_gated"] == pytest.approx(by_k[1], abs=0.05)
     assert "amplitude-gated decode" in ef.format_report(rep)
+    assert "coarse p10 - p90" in ef.format_report(rep)
+    for r in rep["per_object"].values():
+        assert r["coarse_p10"] <= r["coarse_p90"]
+
+
+def test_coarse_spread_is_the_10th_and_90th_percentile_of_the_instances():
+    # 11 instances with coarse errors 0, 10, ..., 100 % d: numpy's linear percentiles are 10 and 90
+    rows = {"coord_err_mm": [1.0] * 11, "coord_err_rel_by_k": [[10.0 * i, 50.0] for i in range(11)]}
+    r = ef._agg(rows)
+    assert (r["coarse_p10"], r["coarse_p90"]) == (10.0, 90.0)
+    assert r["coord_err_rel_by_k"] == [50.0, 50.0]  # the means stay
+    # every crop equally wrong: no spread
+    r = ef._agg({"coord_err_mm": [1.0] * 4, "coord_err_rel_by_k": [[25.0, 1.0]] * 4})
+    assert (r["coarse_p10"], r["coarse_p90"]) == (25.0, 25.0)
+    assert "coarse_p10" not in ef._agg({"coord_err_mm": [1.0]})  # RGB / xyz reports: no 2^0 column
 
 
 def _report(coarse: float, gated: float, l1_0: float, n: int = 5, scenes=(1, 2)) -> dict:
