@@ -83,6 +83,10 @@ fit-test *ARGS:
 profile-step *ARGS:
     {{python}} bench/profile_step.py {{ARGS}}
 
+# AdamW's update of the whole network: the default implementation against the fused kernel (optim.fused)
+bench-optimizer *ARGS:
+    {{python}} bench/optimizer_step.py {{ARGS}}
+
 # one of the paper's ablations on the demo data (after `just demo`, the baseline): just ablation NAME [key=value ...]
 ablation NAME *ARGS:
     {{python}} bench/ablations.py run {{NAME}} {{ARGS}}
