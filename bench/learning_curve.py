@@ -16,8 +16,8 @@ Writes ``OUT/curve.json`` (one row per step), ``OUT/curve.md`` (the table) and `
 (ADD(-S) 0.1d and AUC per scene and the coordinate error of G_q in % of the diameter against
 the training step).
 
-Where would a target be met? ``curve.md`` and ``extrapolation.json`` also hold, for each of issue 15's
-targets (coordinate error <= 10 % d, scene 1 ADD(-S) 0.1d >= 80 %, scene 2 >= 50 %), a power
+Where would a target be met? ``curve.md`` and ``extrapolation.json`` also hold, for each of issue 28's
+targets (gated coordinate error <= 15 % d, scene 1 ADD(-S) 0.1d >= 85 %, scene 2 >= 40 %), a power
 law fitted by least squares in log-log to the *gap* (coordinate error; 100 - ADD(-S)) against
 the training minutes of each checkpoint (``train_time_s``), and the training time at which the
 fit meets the target. A power law is the usual shape of such curves (error ~ compute^-b); with a
@@ -41,10 +41,10 @@ sys.path.insert(0, str(ROOT))
 __all__ = ["checkpoint_list", "curve_rows", "format_table", "power_law_fit", "extrapolate",
            "format_extrapolation", "TARGETS", "main"]
 
-#: issue 15's targets: (row key, name, target value, True where higher is better)
-TARGETS = [("coord_err_pct_d", "coord err (% d) <= 10", 10.0, False),
-           ("add_0.1d_s1", "scene 1 ADD(-S) 0.1d >= 80 %", 80.0, True),
-           ("add_0.1d_s2", "scene 2 ADD(-S) 0.1d >= 50 %", 50.0, True)]
+#: issue 28's targets: (row key, name, target value, True where higher is better)
+TARGETS = [("gated_pct_d", "gated coord err (% d) <= 15", 15.0, False),
+           ("add_0.1d_s1", "scene 1 ADD(-S) 0.1d >= 85 %", 85.0, True),
+           ("add_0.1d_s2", "scene 2 ADD(-S) 0.1d >= 40 %", 40.0, True)]
 
 
 def checkpoint_list(paths: list[str]) -> list[Path]:
@@ -67,7 +67,11 @@ def curve_rows(out: Path, scenes: list[int]) -> list[dict]:
     """One row per ``OUT/step_NNNNNN`` folder with finished results: ``step``, per scene ``S``
     ``add_0.1d_sS``, ``auc_sS``, ``ar_sS`` (%), ``ms_per_object_sS``, ``train_min`` (the
     checkpoint's summed training step time, from ``checkpoint.json``), and from the feature report
-    ``coord_err_pct_d``, ``px_within_0.1d``, ``iou_visib`` (missing values are None)."""
+    ``coord_err_pct_d`` (all frequencies decoded), ``gated_pct_d`` (amplitude-gated decode),
+    ``coarse_pct_d`` (2^0 alone; mean over the objects) and ``coarse_asym_pct_d`` (the same over
+    the objects without symmetry), ``pe_l1_f0`` (the 2^0 PE L1), ``px_within_0.1d``,
+    ``iou_visib`` (missing values are None: reports of RGB / xyz models, or written before a key
+    existed)."""
     rows = []
     for d in sorted(out.glob("step_*")):
         if not d.is_dir():
@@ -86,8 +90,16 @@ def curve_rows(out: Path, scenes: list[int]) -> list[dict]:
             row[f"ms_per_object_s{s}"] = (None if m.get("time_per_object_s") is None
                                           else 1000.0 * m["time_per_object_s"])
         fp = d / "features" / "features.json"
-        f = json.loads(fp.read_text())["all"] if fp.exists() else {}
+        rep = json.loads(fp.read_text()) if fp.exists() else {}
+        f = rep.get("all", {})
         row["coord_err_pct_d"] = f.get("coord_err_rel")
+        row["gated_pct_d"] = f.get("coord_err_rel_gated")
+        row["coarse_pct_d"] = (f.get("coord_err_rel_by_k") or [None])[0]
+        sym = rep.get("symmetric_objects")
+        asym = [v["coord_err_rel_by_k"][0] for o, v in rep.get("per_object", {}).items()
+                if sym is not None and int(o) not in sym and v.get("coord_err_rel_by_k")]
+        row["coarse_asym_pct_d"] = float(np.mean(asym)) if asym else None
+        row["pe_l1_f0"] = (f.get("pe_l1") or [None])[0]
         row["px_within_0.1d"] = f.get("pix_within_10pct")
         row["iou_visib"] = f.get("iou_visib")
         rows.append(row)
@@ -99,15 +111,19 @@ def format_table(rows: list[dict], scenes: list[int]) -> str:
     cols = ["step", "train_min"]
     for s in scenes:
         cols += [f"add_0.1d_s{s}", f"auc_s{s}", f"ar_s{s}"]
-    cols += ["coord_err_pct_d", "px_within_0.1d", "iou_visib"]
+    cols += ["coord_err_pct_d", "gated_pct_d", "coarse_pct_d", "coarse_asym_pct_d", "pe_l1_f0",
+             "px_within_0.1d", "iou_visib"]
     names = {"step": "step", "train_min": "train min", "coord_err_pct_d": "coord err (% d)",
+             "gated_pct_d": "gated (% d)", "coarse_pct_d": "coarse 2^0 (% d)",
+             "coarse_asym_pct_d": "coarse, asymmetric (% d)", "pe_l1_f0": "2^0 PE L1",
              "px_within_0.1d": "px within 0.1 d (%)", "iou_visib": "IoU modal (%)"}
     for s in scenes:
         names.update({f"add_0.1d_s{s}": f"scene {s} ADD(-S) 0.1d", f"auc_s{s}": f"scene {s} AUC",
                       f"ar_s{s}": f"scene {s} AR"})
-    fmt = lambda v: "-" if v is None else (str(v) if isinstance(v, int) else f"{v:.1f}")
+    fmt = lambda c, v: ("-" if v is None else str(v) if isinstance(v, int)
+                        else f"{v:.3f}" if c == "pe_l1_f0" else f"{v:.1f}")
     lines = ["| " + " | ".join(names[c] for c in cols) + " |", "|" + "---|" * len(cols)]
-    lines += ["| " + " | ".join(fmt(r.get(c)) for c in cols) + " |" for r in rows]
+    lines += ["| " + " | ".join(fmt(c, r.get(c)) for c in cols) + " |" for r in rows]
     return "\n".join(lines)
 
 
@@ -188,6 +204,8 @@ def _plot(rows: list[dict], scenes: list[int], title: str):
         series[f"s{s} ADD(-S) 0.1d"] = (steps, val(f"add_0.1d_s{s}"))
         series[f"s{s} AUC"] = (steps, val(f"auc_s{s}"))
     series["coord err % d"] = (steps, val("coord_err_pct_d"))
+    series["gated % d"] = (steps, val("gated_pct_d"))
+    series["coarse asym % d"] = (steps, val("coarse_asym_pct_d"))
     return plot_curves(series, title=title, log_y=False)
 
 

@@ -272,6 +272,11 @@ def _picture_row(image: torch.Tensor, f: dict, k: int, mk: torch.Tensor, o: int,
     return np.concatenate(up, axis=1)
 
 
+def _is_symmetric(info: dict) -> bool:
+    """A models_info entry with a discrete or continuous symmetry."""
+    return bool(info.get("symmetries_discrete") or info.get("symmetries_continuous"))
+
+
 def _agg(rows: dict) -> dict:
     """Means over an object's instances (element-wise for the per-frequency lists), and the
     spread of the coarse error over them: ``coarse_p10`` / ``coarse_p90``, the 10th / 90th
@@ -348,6 +353,7 @@ def evaluate_features(checkpoint, dataset, split: str = "test", scene_ids=None,
               "split": split, "scene_ids": list(scene_ids) if scene_ids else None,
               "feature": ecfg.feature, "n_freqs": ecfg.n_freqs, "min_amplitude": min_amplitude,
               "all": allv, "per_object": per_obj, "per_object_mode": ecfg.per_object,
+              "symmetric_objects": [o for o in obj_ids if _is_symmetric(su.infos.get(o, {}))],
               "class_code": class_code_stats(su.model.extractor),
               "dead_decoder_channels": {str(obj_ids[c]): d for c, d in dead.items()}}
     tiles = [t for o in obj_ids for t in pics[o]]

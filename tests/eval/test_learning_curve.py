@@ -49,6 +49,11 @@ def test_curve_of_two_checkpoints(tiny_ds, tiny_ckpt, tmp_path, capsys):
         f = json.loads((d / "features" / "features.json").read_text())
         assert f["step"] == r["step"] and f["all"]["n"] == 4
         assert r["coord_err_pct_d"] == f["all"]["coord_err_rel"]
+        assert r["gated_pct_d"] == f["all"]["coord_err_rel_gated"]
+        assert r["coarse_pct_d"] == f["all"]["coord_err_rel_by_k"][0]
+        assert r["pe_l1_f0"] == f["all"]["pe_l1"][0]
+        assert f["symmetric_objects"] == [2]  # the tiny dataset's object 2 turns about z
+        assert r["coarse_asym_pct_d"] == f["per_object"]["1"]["coord_err_rel_by_k"][0]
     # scene 1 has 3 images with 5 targets, scene 2 one image with 3: the scenes were split
     n1 = json.loads((out / "step_000000" / "eval_s1" / "metrics.json").read_text())["num_targets"]
     n2 = json.loads((out / "step_000000" / "eval_s2" / "metrics.json").read_text())["num_targets"]
@@ -58,7 +63,7 @@ def test_curve_of_two_checkpoints(tiny_ds, tiny_ckpt, tmp_path, capsys):
     assert res[0] != res[1]
     assert [r["train_min"] for r in rows] == [1.0, 6.0]
     ex = json.loads((out / "extrapolation.json").read_text())
-    assert [e["key"] for e in ex] == ["coord_err_pct_d", "add_0.1d_s1", "add_0.1d_s2"]
+    assert [e["key"] for e in ex] == ["gated_pct_d", "add_0.1d_s1", "add_0.1d_s2"]
     assert all(e["n_points"] == 2 and e["a"] is None for e in ex)  # two points: no fit
     assert (out / "curve.png").stat().st_size > 1000
     assert "| 5 |" in (out / "curve.md").read_text()
@@ -77,11 +82,14 @@ def test_curve_of_two_checkpoints(tiny_ds, tiny_ckpt, tmp_path, capsys):
 
 def test_format_table_by_hand():
     rows = [{"step": 500, "train_min": 4.25, "add_0.1d_s1": 12.5, "auc_s1": 40.0, "ar_s1": None,
-             "coord_err_pct_d": 33.333, "px_within_0.1d": 2.0, "iou_visib": 70.0}]
+             "coord_err_pct_d": 33.333, "gated_pct_d": 25.06, "coarse_pct_d": 24.0,
+             "coarse_asym_pct_d": None, "pe_l1_f0": 0.48123, "px_within_0.1d": 2.0,
+             "iou_visib": 70.0}]
     t = lc.format_table(rows, [1]).splitlines()
     assert t[0] == ("| step | train min | scene 1 ADD(-S) 0.1d | scene 1 AUC | scene 1 AR | coord err (% d) | "
+                    "gated (% d) | coarse 2^0 (% d) | coarse, asymmetric (% d) | 2^0 PE L1 | "
                     "px within 0.1 d (%) | IoU modal (%) |")
-    assert t[2] == "| 500 | 4.2 | 12.5 | 40.0 | - | 33.3 | 2.0 | 70.0 |"
+    assert t[2] == "| 500 | 4.2 | 12.5 | 40.0 | - | 33.3 | 25.1 | 24.0 | - | 0.481 | 2.0 | 70.0 |"
 
 
 def test_missing_checkpoint_is_a_clear_error(tmp_path, capsys):
@@ -109,23 +117,23 @@ def test_power_law_fit_rejects_bad_input():
 
 
 def test_extrapolate_by_hand():
-    # coord err = 40 * t^-0.5: 10 % d at t = 16 min. ADD s1 = 100 - 80 * t^-0.5: 80 % at
-    # t = (80 / 20)^2 = 16 min. ADD s2 flat at 30 %: never 50 %.
+    # gated coord err = 60 * t^-0.5: 15 % d at t = 16 min. ADD s1 = 100 - 60 * t^-0.5: 85 % at
+    # t = (60 / 15)^2 = 16 min. ADD s2 flat at 30 %: never 40 %.
     ts = [1.0, 4.0, 9.0]
-    rows = [{"step": i, "train_min": t, "coord_err_pct_d": 40 * t ** -0.5,
-             "add_0.1d_s1": 100 - 80 * t ** -0.5, "add_0.1d_s2": 30.0} for i, t in enumerate(ts)]
-    rows.append({"step": 9, "train_min": None, "coord_err_pct_d": 1.0})  # no time: left out
+    rows = [{"step": i, "train_min": t, "gated_pct_d": 60 * t ** -0.5,
+             "add_0.1d_s1": 100 - 60 * t ** -0.5, "add_0.1d_s2": 30.0} for i, t in enumerate(ts)]
+    rows.append({"step": 9, "train_min": None, "gated_pct_d": 1.0})  # no time: left out
     ce, s1, s2 = lc.extrapolate(rows)
     assert ce["n_points"] == 3 and ce["b"] == pytest.approx(-0.5)
     assert ce["predicted_min"] == pytest.approx(16.0) and ce["reached_at_min"] is None
-    assert (ce["last_min"], ce["last_value"]) == (9.0, pytest.approx(40 / 3))
+    assert (ce["last_min"], ce["last_value"]) == (9.0, pytest.approx(20.0))
     assert s1["predicted_min"] == pytest.approx(16.0)
     assert s2["b"] == pytest.approx(0.0, abs=1e-12) and s2["predicted_min"] == math.inf
     # a target met by a point is reported at the first such point
-    rows[2]["coord_err_pct_d"] = 9.0
+    rows[2]["gated_pct_d"] = 14.0
     assert lc.extrapolate(rows)[0]["reached_at_min"] == 9.0
     # fit_from_min drops the early points: two left, no fit
     ce = lc.extrapolate(rows, fit_from_min=2.0)[0]
     assert ce["n_points"] == 2 and ce["a"] is None and ce["predicted_min"] is None
     md = lc.format_extrapolation(lc.extrapolate(rows[:3]))
-    assert "| coord err (% d) <= 10 | 3 | 9: 9.0 |" in md and "| never |" in md
+    assert "| gated coord err (% d) <= 15 | 3 | 9: 14.0 |" in md and "| never |" in md
