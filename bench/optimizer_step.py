@@ -20,7 +20,8 @@ from pathlib import Path
 
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
 
 from mrpe_dr.config import load_config  # noqa: E402
 from mrpe_dr.model.mrpe import MRPE  # noqa: E402
@@ -32,7 +33,8 @@ from mrpe_dr.train.trainer import set_adamw_fused  # noqa: E402
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
                                  formatter_class=argparse.RawDescriptionHelpFormatter, epilog=__doc__)
-    ap.add_argument("--config", default="configs/bench/train_long.yaml")
+    ap.add_argument("--config", default=str(ROOT / "configs/bench/train_long.yaml"),
+                    help="training config whose network is updated (default: the long run's)")
     ap.add_argument("--steps", type=int, default=25, help="updates per variant (3 of them warm-up)")
     a = ap.parse_args(argv)
     if a.steps < 4:

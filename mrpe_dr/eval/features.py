@@ -38,7 +38,13 @@ jitter), run through the extractor, and compared with the ground truth rendered 
 * ``rgb_l1`` ('rgb' models, which have no coordinates: the coordinate errors are NaN): the masked
   L1 of ``G_q`` against ``2 color - 1``.
 
-Per-object values are means over the object's instances; ``all`` is the mean over objects.
+* ``coarse_p10`` / ``coarse_p90`` ('pe' models, per object only): the 10th / 90th percentile over
+  the object's instances of the error decoded from 2^0 alone: whether every crop is about as wrong
+  as the mean or some crops are right and others not;
+* ``symmetric_objects``: the objects with a symmetry in models_info (for means over the others).
+
+Per-object values are means over the object's instances (but the percentiles); ``all`` is the
+mean over objects.
 
 ``--compare A B ...`` (features.json files or the folders holding them) judges a lever the way
 issue 28 asks: per object, the coarse (2^0 alone) / gated coordinate error and the 2^0 PE L1 of

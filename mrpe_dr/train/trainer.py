@@ -50,6 +50,12 @@ def set_adamw_fused(opt: torch.optim.Optimizer, fused: bool) -> None:
     for g in opt.param_groups:
         g["fused"] = True if ok else None
         g["foreach"] = None
+        if ok:  # the fused kernel wants each step count as float32 on its parameter's device
+            for p in g["params"]:
+                st = opt.state.get(p, {})
+                if torch.is_tensor(st.get("step")):
+                    st["step"] = st["step"].to(device=p.device, dtype=torch.float32)
+    opt._step_supports_amp_scaling = ok  # as Adam.__init__ sets it for the chosen kernel
 
 
 @contextmanager

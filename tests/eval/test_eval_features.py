@@ -173,6 +173,16 @@ def test_coarse_spread_is_the_10th_and_90th_percentile_of_the_instances():
     assert "coarse_p10" not in ef._agg({"coord_err_mm": [1.0]})  # RGB / xyz reports: no 2^0 column
 
 
+def test_per_object_table_of_a_report_without_the_spread():
+    row = {"n": 3, "coord_err_rel_by_k": [20.0, 30.0], "coord_err_rel_gated": 21.0,
+           "coord_err_rel": 30.0, "pe_l1": [0.5, 0.6], "pe_l1_zero": [0.63, 0.63]}
+    rep = {"per_object": {"1": dict(row), "2": dict(row, coarse_p10=12.5, coarse_p90=31.0)},
+           "all": dict(row, n=6)}
+    lines = ef._per_object_lines(rep)
+    assert lines[5].endswith("| 20.0 / 21.0 / 30.0 | - |")  # written before the spread existed
+    assert lines[6].endswith("| 20.0 / 21.0 / 30.0 | 12.5 - 31.0 |")
+
+
 def _report(coarse: float, gated: float, l1_0: float, n: int = 5, scenes=(1, 2)) -> dict:
     row = {"n": n, "coord_err_rel_by_k": [coarse, 30.0, 31.0], "coord_err_rel_gated": gated,
            "pe_l1": [l1_0, 0.6, 0.62]}

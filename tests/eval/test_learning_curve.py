@@ -137,3 +137,23 @@ def test_extrapolate_by_hand():
     assert ce["n_points"] == 2 and ce["a"] is None and ce["predicted_min"] is None
     md = lc.format_extrapolation(lc.extrapolate(rows[:3]))
     assert "| gated coord err (% d) <= 15 | 3 | 9: 14.0 |" in md and "| never |" in md
+
+
+def test_curve_rows_of_new_and_old_feature_reports(tmp_path):
+    """The asymmetric objects' coarse error is their mean; a report written before the new keys
+    gives None for them, not an error."""
+    per = {str(o): {"coord_err_rel_by_k": [c, 40.0]} for o, c in [(1, 10.0), (2, 20.0), (3, 90.0)]}
+    new = {"symmetric_objects": [3], "per_object": per,
+           "all": {"coord_err_rel": 41.0, "coord_err_rel_gated": 35.0,
+                   "coord_err_rel_by_k": [40.0, 41.0], "pe_l1": [0.5, 0.6]}}
+    old = {"per_object": per, "all": {"coord_err_rel": 41.0}}
+    for step, rep in [(1, new), (2, old)]:
+        d = tmp_path / f"step_{step:06d}" / "features"
+        d.mkdir(parents=True)
+        (d / "features.json").write_text(json.dumps(rep))
+    a, b = lc.curve_rows(tmp_path, [1])
+    assert a["coarse_asym_pct_d"] == 15.0  # objects 1 and 2, not the symmetric 3
+    assert (a["gated_pct_d"], a["coarse_pct_d"], a["pe_l1_f0"]) == (35.0, 40.0, 0.5)
+    assert b["coord_err_pct_d"] == 41.0
+    assert all(b[k] is None for k in ("gated_pct_d", "coarse_pct_d", "coarse_asym_pct_d", "pe_l1_f0"))
+    assert "| 2 | - |" in lc.format_table([a, b], [1])

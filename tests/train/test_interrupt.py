@@ -17,9 +17,9 @@ TINY = ["data.num_workers=0", "model.extractor.n_freqs=3",
         "aug.occlusion_prob=1.0", "data.obj_ids=[1]"]
 
 
-def _trainer(ds, refs, out) -> Trainer:
+def _trainer(ds, refs, out, extra=()) -> Trainer:
     return Trainer(load_config(TrainConfig, None, [f"out={out}", f"data.dataset={ds['root']}",
-                                                   f"data.refs={refs}"] + TINY))
+                                                   f"data.refs={refs}"] + TINY + list(extra)))
 
 
 def _logged_steps(out) -> list[int]:
@@ -59,10 +59,11 @@ def test_ctrl_c_writes_the_checkpoint_of_its_step_and_the_resume_is_exact(
     monkeypatch.undo()
 
     torch.manual_seed(999)  # the global RNG must not matter
-    resumed = _trainer(tiny_ds, tiny_refs, out)
+    # optim.fused may change on a resume: the checkpoint's groups say fused, the config does not
+    resumed = _trainer(tiny_ds, tiny_refs, out, ["optim.fused=false"])
     resumed.run()
     assert resumed.step == 4
-    assert resumed.opt.param_groups[0]["fused"] is True  # optim.fused survives the resume
+    assert not resumed.opt.param_groups[0]["fused"]
     for k, v in resumed.model.state_dict().items():
         assert torch.allclose(v, ref[k], atol=1e-6, rtol=1e-5), k
     assert _logged_steps(out) == [2, 3, 4]

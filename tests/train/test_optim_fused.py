@@ -40,6 +40,7 @@ def test_fused_after_construction_runs_torchs_fused_kernel(dtype, monkeypatch):
     plain = torch.optim.AdamW(c, lr=1e-2, weight_decay=0.1, fused=True)
     set_adamw_fused(plain, False)
     assert switched.param_groups[0]["fused"] is True and not plain.param_groups[0]["fused"]
+    assert switched._step_supports_amp_scaling and not plain._step_supports_amp_scaling
     _run(native, a, 5)
     assert len(calls) == 5
     _run(switched, b, 5)
