@@ -46,8 +46,9 @@ def main(argv=None) -> int:
         torch.manual_seed(0)
         model = MRPE(cfg.model)
         g = torch.Generator().manual_seed(1)
-        for p in model.parameters():
-            p.grad = torch.randn(p.shape, generator=g) * 1e-3
+        for p in model.parameters():  # empty_like: the parameter's strides (channels_last
+            # convs), as autograd gives them; the fused kernel reads a grad of other strides wrongly
+            p.grad = torch.empty_like(p).normal_(generator=g) * 1e-3
         opt = torch.optim.AdamW(model.parameters(), lr=cfg.optim.lr, weight_decay=cfg.optim.weight_decay,
                                 foreach=True if name == "foreach" else None)
         if name != "foreach":

@@ -81,3 +81,30 @@ def test_fused_is_left_off_for_parameters_without_a_fused_kernel():
     opt = torch.optim.AdamW(p)
     set_adamw_fused(opt, True)
     assert opt.param_groups[0]["fused"] is None
+
+
+def test_fused_update_of_channels_last_convs_equals_the_default():
+    """The training's conv weights are channels_last; autograd gives their gradients the same
+    strides (the layout the fused kernel needs), and the two updates agree."""
+    nets = []
+    for _ in range(2):
+        torch.manual_seed(0)
+        nets.append(torch.nn.Sequential(torch.nn.Conv2d(3, 8, 3), torch.nn.ReLU(),
+                                        torch.nn.Conv2d(8, 4, 3)).to(memory_format=torch.channels_last))
+    opts = [torch.optim.AdamW(n.parameters(), lr=1e-2, weight_decay=0.1) for n in nets]
+    set_adamw_fused(opts[0], False)
+    set_adamw_fused(opts[1], True)
+    x = torch.randn(2, 3, 9, 9, generator=torch.Generator().manual_seed(1)).to(
+        memory_format=torch.channels_last)
+    for _ in range(3):
+        nets[0](x).square().mean().backward()
+        for p, q in zip(nets[0].parameters(), nets[1].parameters()):
+            assert p.grad.stride() == p.stride()
+            q.grad = p.grad.clone()  # the same numbers in the same layout
+        for o in opts:
+            o.step()
+            o.zero_grad()
+    for p, q in zip(nets[0].parameters(), nets[1].parameters()):
+        assert p.dim() != 4 or not p.is_contiguous()  # the test is about channels_last weights
+        assert torch.allclose(p, q, atol=1e-6, rtol=0)
+
