@@ -172,6 +172,17 @@ def load_intrinsics(spec, im_id: int | None = None) -> tuple[np.ndarray, str]:
     return check_camera_matrix(_numbers(tokens, src), src, "K"), "command line (--K)"
 
 
+def _only_im_id(entries: dict, im_id: int | None, what: str) -> int:
+    """``im_id`` as given, else the one image of a per-image BOP file (``entries`` keyed by
+    im_id); several images and no ``im_id``: an error that starts with ``what``."""
+    if im_id is not None:
+        return im_id
+    if len(entries) != 1:
+        raise PredictError(f"{what}: pass --im-id (or an image path .../rgb/IIIIII.png) to "
+                           f"choose one")
+    return next(iter(entries))
+
+
 def _load_intrinsics_file(path: str, im_id: int | None) -> tuple[np.ndarray, str]:
     from ..data.bop.files import load_json
 
@@ -188,11 +199,7 @@ def _load_intrinsics_file(path: str, im_id: int | None) -> tuple[np.ndarray, str
         return check_camera_matrix(bop.load_camera_json(path)["K"], path, "fx, fy, cx, cy"), path
     if content and all(isinstance(k, str) and k.isdigit() for k in content):  # scene_camera.json
         cams = bop.load_scene_camera(path)
-        if im_id is None:
-            if len(cams) != 1:
-                raise PredictError(f"{path}: a scene_camera.json with {len(cams)} images: pass "
-                                   f"--im-id (or an image path .../rgb/IIIIII.png) to choose one")
-            im_id = next(iter(cams))
+        im_id = _only_im_id(cams, im_id, f"{path}: a scene_camera.json with {len(cams)} images")
         if im_id not in cams:
             raise PredictError(f"{path}: no entry for im_id {im_id} (it has im_ids "
                                f"{sorted(cams)[:10]}{' ...' if len(cams) > 10 else ''})")
@@ -262,11 +269,7 @@ def _boxes_from_gt_info(path: str, scene_id, im_id) -> list[dict]:
         raise PredictError(f"{path}: a scene_gt_info.json gives boxes without object ids; they "
                            f"are read from {gt_path}, which does not exist")
     gts = bop.load_scene_gt(gt_path)
-    if im_id is None:
-        if len(infos) != 1:
-            raise PredictError(f"{path}: boxes of {len(infos)} images: pass --im-id (or an image "
-                               f"path .../rgb/IIIIII.png) to choose one")
-        im_id = next(iter(infos))
+    im_id = _only_im_id(infos, im_id, f"{path}: boxes of {len(infos)} images")
     if im_id not in infos or im_id not in gts:
         raise PredictError(f"{path}: no entry for im_id {im_id} (here or in {gt_path})")
     if len(infos[im_id]) != len(gts[im_id]):
