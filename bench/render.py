@@ -42,7 +42,7 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 import trimesh  # noqa: E402
 
-from mrpe_dr.geometry.mitsuba_camera import camera_rays  # noqa: E402
+from mrpe_dr.geometry.camera import camera_rays  # noqa: E402
 from mrpe_dr.geometry.rotations import random_rotations  # noqa: E402
 from mrpe_dr.render import FeatureRenderer  # noqa: E402
 

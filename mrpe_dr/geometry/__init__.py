@@ -12,11 +12,12 @@ Conventions shared by every submodule (details in each module's docstring):
 
 Modules: :mod:`.rotations`, :mod:`.symmetry`, :mod:`.camera`, :mod:`.encoding`, :mod:`.updates` (Algorithm 1 and
 the plain CosyPose update), :mod:`.voting` (medoids), :mod:`.grid` (DProST grid loss).
-``mitsuba_camera`` (OpenCV -> Mitsuba sensor) is not imported here: it needs Mitsuba.
+``mitsuba_camera`` (OpenCV -> Mitsuba sensor dicts) is not imported here: it needs Mitsuba.
 """
 
-from .camera import (backproject, crop_affine_cv2, crop_box_from_bbox, crop_image, crop_intrinsics,
-                     focal_mean, object_ray_directions, project_camera_points, project_points,
+from .camera import (backproject, camera_pixel_directions, camera_rays, crop_affine_cv2,
+                     crop_box_from_bbox, crop_image, crop_intrinsics, focal_mean,
+                     object_ray_directions, pixel_centers, project_camera_points, project_points,
                      transform_points)
 from .encoding import (GATE_AMPLITUDE, decode_positional_encoding, decode_positional_encoding_image,
                        normalization_params, normalize_coords, pe_channels, positional_encoding,
@@ -40,7 +41,7 @@ __all__ = [
     "symmetric_poses", "canonical_symmetric_pose",
     # camera
     "transform_points", "project_camera_points", "project_points", "backproject",
-    "object_ray_directions",
+    "object_ray_directions", "pixel_centers", "camera_pixel_directions", "camera_rays",
     "crop_box_from_bbox", "crop_intrinsics", "crop_affine_cv2", "crop_image", "focal_mean",
     # encoding
     "normalization_params", "normalize_coords", "positional_encoding", "positional_encoding_image",

@@ -36,6 +36,9 @@ __all__ = [
     "project_points",
     "backproject",
     "object_ray_directions",
+    "pixel_centers",
+    "camera_pixel_directions",
+    "camera_rays",
     "crop_box_from_bbox",
     "crop_intrinsics",
     "crop_affine_cv2",
@@ -126,13 +129,62 @@ def object_ray_directions(R: torch.Tensor, K: torch.Tensor, height: int, width: 
     """
     check_last(R, (3, 3), "R")
     check_last(K, (3, 3), "K")
-    v, u = torch.meshgrid(torch.arange(height, dtype=R.dtype, device=R.device) + 0.5,
-                          torch.arange(width, dtype=R.dtype, device=R.device) + 0.5, indexing="ij")
-    h = torch.stack((u, v, torch.ones_like(u)), dim=-1).reshape(-1, 3)  # (HW, 3)
+    h = pixel_centers(height, width, R.dtype, R.device).reshape(-1, 3)  # (HW, 3)
     M = R.transpose(-1, -2) @ torch.linalg.inv(K.to(R))  # (..., 3, 3)
     d = torch.einsum("...ij,nj->...in", M, h)  # (..., 3, HW)
     d = d / d.norm(dim=-2, keepdim=True)
     return d.reshape(*d.shape[:-1], height, width)
+
+
+def pixel_centers(height: int, width: int, dtype: torch.dtype = torch.float64,
+                  device=None) -> torch.Tensor:
+    """Homogeneous pixel-centre coordinates ``(u + 0.5, v + 0.5, 1)``, row-major. -> (H, W, 3)."""
+    v, u = torch.meshgrid(torch.arange(height, dtype=dtype, device=device) + 0.5,
+                          torch.arange(width, dtype=dtype, device=device) + 0.5, indexing="ij")
+    return torch.stack((u, v, torch.ones_like(u)), dim=-1)
+
+
+def camera_pixel_directions(K: torch.Tensor, height: int, width: int) -> torch.Tensor:
+    """Camera-frame ray directions ``K^-1 (u + 0.5, v + 0.5, 1)`` (camera z = 1, not unit).
+
+    K: (..., 3, 3) -> (..., H, W, 3).
+    """
+    K = torch.as_tensor(K)
+    x = pixel_centers(height, width, K.dtype, K.device)  # (H, W, 3)
+    Kinv = torch.linalg.inv(K)
+    return torch.einsum("...ij,hwj->...hwi", Kinv, x)
+
+
+def camera_rays(K, R, t, height: int, width: int, normalize: bool = True):
+    """Object-frame rays of every pixel of the OpenCV camera (K, R, t).
+
+    Args:
+        K, R: (..., 3, 3); t: (..., 3) (torch tensors or arrays; computed in their dtype, numpy in
+            float64).
+        normalize: unit directions if True; else the directions have camera z = 1 (a hit at ray
+            parameter ``lambda`` then has camera depth ``lambda``).
+    Returns:
+        ``(origins (..., H, W, 3), directions (..., H, W, 3), z_per_unit (..., H, W))`` with
+        ``origins = -R^T t`` (the camera centre), ``directions = R^T d_cam`` and ``z_per_unit`` the
+        camera z per unit of ray parameter (1 when not normalized): depth = t_hit * z_per_unit.
+    """
+    K, R, t = (torch.as_tensor(np.asarray(a, np.float64)) if not isinstance(a, torch.Tensor) else a
+               for a in (K, R, t))
+    dtype = torch.promote_types(torch.promote_types(K.dtype, R.dtype), t.dtype)
+    if not dtype.is_floating_point:
+        dtype = torch.float64
+    K, R, t = K.to(dtype), R.to(dtype), t.to(dtype)
+    d_cam = camera_pixel_directions(K, height, width)  # (..., H, W, 3)
+    if normalize:
+        n = d_cam.norm(dim=-1, keepdim=True)
+        d_cam = d_cam / n
+        z = d_cam[..., 2]
+    else:
+        z = torch.ones_like(d_cam[..., 2])
+    d_obj = torch.einsum("...ji,...hwj->...hwi", R, d_cam)  # R^T d
+    o = -torch.einsum("...ji,...j->...i", R, t)  # -R^T t
+    o = o[..., None, None, :].expand_as(d_obj)
+    return o, d_obj, z
 
 
 def focal_mean(K):

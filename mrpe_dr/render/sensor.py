@@ -9,7 +9,7 @@ perspective sensor of :func:`mrpe_dr.geometry.mitsuba_camera.opencv_to_mitsuba_s
 Film sample ``s in [0, 1]^2`` (relative to the film crop, as Mitsuba's integrators pass it) is the
 continuous pixel position ``(x, y) = s * crop_size + crop_offset``; its ray in the OpenCV camera
 frame is ``d = K^-1 (x, y, 1)``, so a pixel-centre sample ``s = (u + 0.5, v + 0.5) / (W, H)`` gives
-exactly the ray of :func:`mrpe_dr.geometry.mitsuba_camera.camera_rays`. Rays start on the near
+exactly the ray of :func:`mrpe_dr.geometry.camera.camera_rays`. Rays start on the near
 plane (camera z = ``near_clip``) and end on the far plane, like Mitsuba's perspective camera.
 Use with ``opencv_to_pinhole_sensor`` (registered by :func:`mrpe_dr.render.set_variant`).
 """

@@ -115,7 +115,7 @@ class MitsubaScene:
     def pixel_rays(self, K: np.ndarray, height: int, width: int):
         """``(mi.Ray3f of the H*W pixel centres (row-major, unit directions from the camera
         centre), z_per_unit (H, W))`` of a pinhole camera ``K`` at the origin of the scene frame."""
-        from mrpe_dr.geometry.mitsuba_camera import camera_rays
+        from mrpe_dr.geometry.camera import camera_rays
 
         mi = self.mi
         _, dirs, zper = camera_rays(K, np.eye(3), np.zeros(3), height, width, normalize=True)
