@@ -32,7 +32,7 @@ from mrpe_dr.geometry.camera import object_ray_directions  # noqa: E402
 from mrpe_dr.geometry.encoding import positional_encoding_image  # noqa: E402
 from mrpe_dr.model.extractor import ExtractorConfig, FeatureExtractor  # noqa: E402
 from mrpe_dr.model.losses import feature_losses  # noqa: E402
-from mrpe_dr.model.mrpe import decode_geometry, encode_geometry, needs_rays  # noqa: E402
+from mrpe_dr.model.features import decode_geometry, encode_geometry, needs_rays  # noqa: E402
 from mrpe_dr.render import FeatureRenderer  # noqa: E402
 from mrpe_dr.data.meshes import load_meshes  # noqa: E402
 from mrpe_dr.train import StepSampler  # noqa: E402

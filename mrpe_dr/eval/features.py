@@ -195,7 +195,7 @@ def _batch_features(su: _Setup, b: dict, activity, min_amplitude: float) -> dict
     """One batch: the ground truth rendered at the crop intrinsics, the extractor's output, the
     decoded coordinates and their per-pixel errors (metres), mask IoUs and the true feature."""
     from ..geometry.camera import object_ray_directions
-    from ..model.mrpe import decode_geometry, encode_geometry, needs_rays
+    from ..model.features import decode_geometry, encode_geometry, needs_rays
 
     ecfg, N = su.ecfg, su.ecfg.n_freqs
     gt = su.renderer.render(b["obj_id"], b["R"], b["t"], b["K"], FEATURE_SIZE, FEATURE_SIZE)

@@ -179,7 +179,7 @@ def run(checkpoint, dataset, split: str = "test", scene_ids=None, refs_dir=None,
     from ..data.dataset import QueryCropDataset, collate
     from ..render import FeatureRenderer
     from ..data.meshes import load_meshes
-    from ..refs.bank import reference_bank
+    from ..model.bank import ReferenceBank
 
     ck = load_checkpoint(checkpoint)
     obj_ids = [int(o) for o in ck["obj_ids"]]
@@ -210,7 +210,7 @@ def run(checkpoint, dataset, split: str = "test", scene_ids=None, refs_dir=None,
         from ..render.colors import SurfaceColors
 
         colors = SurfaceColors.from_dataset(dataset, obj_ids)
-    refs = reference_bank(refs_path, obj_ids, colors)
+    refs = ReferenceBank.from_refs(refs_path, obj_ids, colors)
     renderer = FeatureRenderer(load_meshes(dataset, obj_ids))
 
     def render_fn(o, R, t, K, h, w):

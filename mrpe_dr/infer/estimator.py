@@ -62,7 +62,7 @@ import torch
 from ..geometry.camera import crop_box_from_bbox, crop_image, crop_intrinsics
 from ..geometry.encoding import GATE_AMPLITUDE, normalization_params
 from ..model.extractor import FEATURE_SIZE
-from ..model.mrpe import decode_geometry
+from ..model.features import decode_geometry
 
 __all__ = ["PoseEstimator", "solve_pnp", "FEATURE_SIZE", "STAGE_CROP", "STAGE_MULTI",
            "STAGE_EXTRACTOR", "STAGE_PNP", "iter_stage"]
@@ -295,7 +295,7 @@ class PoseEstimator:
                         f"{np.round(rc, 5).tolist()} and scale {rs:.5f} but its mesh in "
                         f"{dataset_root} gives {np.round(c, 5).tolist()} and {float(s):.5f}: the "
                         f"references belong to other meshes; rerun `just render-refs`")
-        from ..model.mrpe import ReferenceBank
+        from ..model.bank import ReferenceBank
 
         bank = ReferenceBank.from_objects(per_obj)
         renderer = FeatureRenderer(meshes, variant=variant)

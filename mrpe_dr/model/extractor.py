@@ -6,7 +6,7 @@ the input size S,
 * ``G`` (B,C_g,64,64): the geometric feature, ``tanh``-bounded (PE, normalized coords and unit ray
   directions are in [-1,1]); C_g = 6N for ``feature='pe'`` (channel layout of
   ``positional_encoding``), 3 for 'xyz', 6 for 'xyz_ray' (X, Y, Z, d), 12N for 'pe_ray'
-  (gamma_N(X, Y, Z, d)), 3 for 'rgb' (surface colour); see :func:`mrpe_dr.model.mrpe.encode_geometry`;
+  (gamma_N(X, Y, Z, d)), 3 for 'rgb' (surface colour); see :func:`mrpe_dr.model.features.encode_geometry`;
 * ``E`` (B,C_g,64,64): the predicted per-channel error ``|G - G_gt|``, ``2 * sigmoid`` so in [0,2]
   (the range of the target);
 * ``mask_visib`` (B,1,64,64): modal mask M_q- (probabilities, sigmoid);

@@ -81,7 +81,7 @@ def load_refs(out_dir, obj_ids=None) -> dict[int, dict[str, torch.Tensor]]:
 
     Per object: ``R`` (M,3,3), ``t`` (M,3) m, ``K`` (M,3,3), ``image`` (M,3,S,S), ``coords``
     (M,3,S,S), ``mask_modal`` / ``mask_visib`` and ``mask_amodal`` / ``mask`` (M,1,S,S) (both
-    names, the second ones are what :meth:`mrpe_dr.model.mrpe.ReferenceBank.from_objects` takes),
+    names, the second ones are what :meth:`mrpe_dr.model.bank.ReferenceBank.from_objects` takes),
     ``crop_box`` (M,4), ``norm_center`` (3,), ``norm_scale`` () float32, and ``source`` (M,3)
     int64. ``obj_ids``: a subset (default: all objects in ``refs.json``).
     """

@@ -27,10 +27,9 @@ from ..data.dataset import QueryCropDataset, collate
 from ..data.meshes import load_meshes
 from ..data.symmetries import symmetry_tensors
 from ..geometry import canonical_symmetric_pose
-from ..model import MRPE
+from ..model import MRPE, ReferenceBank
 from ..model.extractor import FEATURE_SIZE
 from ..model.losses import MRPELoss
-from ..refs.bank import reference_bank
 from .config import RESUMABLE_KEYS, TrainConfig
 from .log import append_jsonl, last_logged_step, plot_log, truncate_log
 from .schedule import OCCLUSION_SEED_STRIDE, StepSampler, lr_factor, lr_lambda
@@ -163,7 +162,7 @@ class Trainer:
             from ..render.colors import SurfaceColors
 
             self.colors = SurfaceColors.from_dataset(root, self.obj_ids)
-        self.refs = reference_bank(self.refs_dir, self.obj_ids, self.colors).to(self.device)
+        self.refs = ReferenceBank.from_refs(self.refs_dir, self.obj_ids, self.colors).to(self.device)
         from ..render import FeatureRenderer
 
         self.renderer = FeatureRenderer(load_meshes(root, self.obj_ids), variant=self._variant())

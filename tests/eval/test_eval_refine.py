@@ -79,14 +79,14 @@ def _setup(tiny_ds, tiny_ckpt):
     from mrpe_dr.data.dataset import QueryCropDataset, collate
     from mrpe_dr.render import FeatureRenderer
     from mrpe_dr.data.meshes import load_meshes
-    from mrpe_dr.refs.bank import reference_bank
+    from mrpe_dr.model.bank import ReferenceBank
 
     ck = load_checkpoint(tiny_ckpt)
     net = build_model(ck)
     ds = QueryCropDataset(tiny_ds["root"], "test", [1, 2], input_size=net.cfg.extractor.input_size,
                           train=False)
     ds.items = [it for it in ds.items if it["obj_id"] == 1][:4]
-    refs = reference_bank(ck["refs_dir"], [1, 2])
+    refs = ReferenceBank.from_refs(ck["refs_dir"], [1, 2])
     rend = FeatureRenderer(load_meshes(tiny_ds["root"], [1, 2]))
 
     def render_fn(o, R, t, K, h, w):

@@ -209,7 +209,7 @@ def test_load_refs_feeds_the_reference_bank(built_refs, tmp_path):
     with pytest.raises(RefsError, match="refs.json does not exist"):
         load_refs(tmp_path)
     try:
-        from mrpe_dr.model.mrpe import ReferenceBank
+        from mrpe_dr.model.bank import ReferenceBank
     except ImportError:  # pragma: no cover - the model package is optional here
         pytest.skip("mrpe_dr.model not importable")
     bank = ReferenceBank.from_objects(refs)
