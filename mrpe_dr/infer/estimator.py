@@ -65,7 +65,7 @@ from ..model.extractor import FEATURE_SIZE
 from ..model.features import decode_geometry
 
 __all__ = ["PoseEstimator", "solve_pnp", "FEATURE_SIZE", "STAGE_CROP", "STAGE_MULTI",
-           "STAGE_EXTRACTOR", "STAGE_PNP", "iter_stage"]
+           "STAGE_EXTRACTOR", "STAGE_PNP", "iter_stage", "MAX_BOX_SIZE"]
 
 STAGE_CROP = "crop"
 STAGE_MULTI = "extractor+multi_ref"

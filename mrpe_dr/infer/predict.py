@@ -40,8 +40,9 @@ writes it; :func:`mrpe_dr.data.bop.save_results_csv`) and ``overlay.png`` (the b
 yellow, each pose's rendered silhouette contour in red with its object id, drawn with
 :mod:`mrpe_dr.viz` as eval's overlays). Errors are one line on stderr and exit status 2.
 
-The checkpoint is required for now; :func:`default_checkpoint` is where the shipped model of
-issue 29 will plug in (``--checkpoint`` then defaults to it).
+Without ``--checkpoint`` / ``--models`` the shipped model of the embedded procedural objects and
+their models folder are used (:func:`default_checkpoint`, :func:`default_models`), where this
+version carries one (:mod:`mrpe_dr.weights`).
 """
 
 from __future__ import annotations

@@ -141,7 +141,7 @@ class ExtractorConfig:
     feature: str = "pe"
     """Geometric feature: 'pe' (gamma_N(X,Y,Z), 6N ch), 'xyz' (3), 'xyz_ray' (6), 'pe_ray' (12N), 'rgb' (3)."""
     n_freqs: int = 5
-    """N, number of positional-encoding frequencies (used when feature='pe')."""
+    """N, number of positional-encoding frequencies (used by the features 'pe' and 'pe_ray')."""
     n_objects: int = 1
     """Number of object classes (rows of the AdaIN class embedding); obj_index is in [0, n)."""
     adain: bool = True
@@ -216,7 +216,7 @@ class ExtractorConfig:
 
     @property
     def geo_channels(self) -> int:
-        """Channels of G (and of E): 6N 'pe', 3 'xyz', 6 'xyz_ray', 12N 'pe_ray'."""
+        """Channels of G (and of E): 6N 'pe', 3 'xyz', 6 'xyz_ray', 12N 'pe_ray', 3 'rgb'."""
         return geo_channels(self.feature, self.n_freqs)
 
     @property

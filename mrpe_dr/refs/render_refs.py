@@ -69,7 +69,7 @@ from .store import (RefsError, carved_mesh_path, contact_sheet_path, load_carved
 __all__ = ["RefsConfig", "RefsError", "FORMAT_VERSION", "build_references", "load_refs",
            "load_refs_meta", "load_carved_meshes", "refs_npz_path", "contact_sheet_path",
            "carved_mesh_path", "default_out_dir", "image_size", "reference_inputs",
-           "carve_object", "contact_sheet"]
+           "carve_object", "reference_sheet"]
 
 FORMAT_VERSION = 1
 """Bump when the content of the stored references changes for the same inputs."""
@@ -313,8 +313,8 @@ def _render(renderer, obj_id: int, chosen: list[dict], K: np.ndarray, S: int) ->
 # contact sheet
 # ---------------------------------------------------------------------------------------------
 
-def contact_sheet(image, coords, mask_modal, mask_amodal, n_freqs: int, source=None,
-                  zoom: int = 2) -> np.ndarray:
+def reference_sheet(image, coords, mask_modal, mask_amodal, n_freqs: int, source=None,
+                    zoom: int = 2) -> np.ndarray:
     """uint8 RGB sheet, one row per reference: image | sin(2^0 pi p) | sin(2^(N-1) pi p) | modal |
     amodal (the PE images show the x, y, z channels as R, G, B, mapped from [-1, 1] to [0, 1]).
 
@@ -560,7 +560,7 @@ def _write_object(run: _Run, obj_id: int, arrays: dict, mesh) -> str | None:
         bop.write_ply(ply_path, mesh.vertices, mesh.faces)
         mesh_sha = _file_record(ply_path, {})["sha256"]
     if cfg.contact_sheet:
-        save_png(contact_sheet_path(out, obj_id), contact_sheet(
+        save_png(contact_sheet_path(out, obj_id), reference_sheet(
             arrays["image"], arrays["coords"], arrays["mask_modal"], arrays["mask_amodal"],
             cfg.n_freqs, arrays["source"]))
     return mesh_sha

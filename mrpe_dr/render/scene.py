@@ -20,7 +20,7 @@ ensure_variant()
 
 import mitsuba as mi  # noqa: E402
 
-__all__ = ["mitsuba_mesh", "object_scene_dict", "build_scene", "shape_by_id"]
+__all__ = ["mitsuba_mesh", "object_scene_dict", "build_scene"]
 
 
 def _as_matrix(to_world) -> np.ndarray | None:
@@ -111,13 +111,4 @@ def build_scene(objects: Mapping[str, object], sensor: dict | None = None,
                 integrator: dict | None = None, extra: Mapping[str, object] | None = None) -> mi.Scene:
     """``mi.Scene`` from :func:`object_scene_dict` (shape ids = the keys of ``objects``)."""
     return mi.load_dict(object_scene_dict(objects, sensor, integrator, extra))
-
-
-def shape_by_id(scene: mi.Scene, shape_id: str) -> mi.Shape:
-    """The shape of ``scene`` whose ``id()`` is ``shape_id`` (KeyError listing the ids otherwise)."""
-    shapes = scene.shapes()
-    for s in shapes:
-        if s.id() == shape_id:
-            return s
-    raise KeyError(f"no shape with id {shape_id!r} in the scene (ids: {[s.id() for s in shapes]})")
 
