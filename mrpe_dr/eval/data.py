@@ -239,3 +239,45 @@ def _render_depth_fn(renderer):
         return r["depth"][0, 0].numpy().astype(np.float64) * MM
     return render_depth
 
+
+
+# ----------------------------------------------------------------------------------------------
+# the diagnostics' inputs (eval-features, eval-refine): a checkpoint on a dataset's crops
+# ----------------------------------------------------------------------------------------------
+
+def model_on_dataset(checkpoint, dataset):
+    """``(ck, obj_ids, infos, model)``: the checkpoint, its objects, the dataset's models_info and
+    the network (eval mode), after checking that the dataset holds the checkpoint's objects
+    (CheckpointError naming both otherwise)."""
+    from ..checkpoint import build_model, check_objects, load_checkpoint
+
+    ck = load_checkpoint(checkpoint)
+    obj_ids = [int(o) for o in ck["obj_ids"]]
+    infos = bop.load_models_info(bop.models_info_path(dataset))
+    check_objects(ck, [o for o in obj_ids if o in infos], f"dataset {dataset}")
+    return ck, obj_ids, infos, build_model(ck).eval()
+
+
+def sampled_crops(dataset, split, obj_ids, input_size: int, min_visib: float, scene_ids=None,
+                  max_items: int = 0, keep_objs=None, what: str = ""):
+    """``(ds, idx)``: the split's test crops (:class:`~mrpe_dr.data.dataset.QueryCropDataset`,
+    ``train=False``) of the objects ``keep_objs`` (default: all of ``obj_ids``) in the scenes
+    ``scene_ids`` (default: all), and at most ``max_items`` of their indices drawn with seed 0
+    (sorted; 0: all). BopError, naming ``what`` and the filters, when no crop is left."""
+    from ..data.dataset import QueryCropDataset
+
+    ds = QueryCropDataset(dataset, split, obj_ids, input_size=input_size,
+                          min_visib_fract=min_visib, train=False)
+    keep = set(int(o) for o in (obj_ids if keep_objs is None else keep_objs))
+    scenes = set(int(s) for s in scene_ids) if scene_ids else None
+    ds.items = [it for it in ds.items
+                if it["obj_id"] in keep and (scenes is None or it["scene_id"] in scenes)]
+    if not ds.items:
+        of = f" of the checkpoint's {what}" if what else ""
+        where = f" in scenes {list(scene_ids)}" if scene_ids else ""
+        raise bop.BopError(f"{bop.split_dir(dataset, split)}: no instance{of}{where} with "
+                           f"visib_fract >= {min_visib}")
+    idx = list(range(len(ds)))
+    if max_items and len(idx) > max_items:
+        idx = sorted(np.random.default_rng(0).choice(len(idx), max_items, replace=False).tolist())
+    return ds, idx

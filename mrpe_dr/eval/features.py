@@ -154,31 +154,16 @@ class _Setup:
 def _setup(checkpoint, dataset, split, scene_ids, min_visib, max_items) -> _Setup:
     """Data set-up: the checkpoint's model (eval mode), the split's crops (``scene_ids`` only, at
     most ``max_items`` drawn with seed 0), the renderer, normalisation and symmetries."""
-    from ..checkpoint import build_model, check_objects, load_checkpoint
-    from ..data import bop
-    from ..data.dataset import QueryCropDataset
     from ..data.meshes import load_meshes
     from ..data.symmetries import symmetry_tensors
     from ..geometry.encoding import normalization_params
     from ..render import FeatureRenderer
+    from .data import model_on_dataset, sampled_crops
 
-    ck = load_checkpoint(checkpoint)
-    obj_ids = [int(o) for o in ck["obj_ids"]]
-    infos = bop.load_models_info(bop.models_info_path(dataset))
-    known = [o for o in obj_ids if o in infos]
-    check_objects(ck, known, f"dataset {dataset}")
-    model = build_model(ck)
-    model.eval()
+    ck, obj_ids, infos, model = model_on_dataset(checkpoint, dataset)
     ecfg = model.cfg.extractor
-    ds = QueryCropDataset(dataset, split, obj_ids, input_size=ecfg.input_size,
-                          min_visib_fract=min_visib, train=False)
-    if scene_ids:
-        ds.items = [it for it in ds.items if it["scene_id"] in set(int(s) for s in scene_ids)]
-        if not ds.items:
-            raise bop.BopError(f"{bop.split_dir(dataset, split)}: no instance in scenes {list(scene_ids)}")
-    idx = list(range(len(ds)))
-    if max_items and len(idx) > max_items:
-        idx = sorted(np.random.default_rng(0).choice(len(idx), max_items, replace=False).tolist())
+    ds, idx = sampled_crops(dataset, split, obj_ids, ecfg.input_size, min_visib, scene_ids,
+                            max_items)
     meshes = load_meshes(dataset, obj_ids)
     renderer = FeatureRenderer(meshes)
     norm = {o: normalization_params(np.asarray(meshes[o].vertices)) for o in obj_ids}

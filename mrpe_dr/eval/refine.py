@@ -35,7 +35,6 @@ import math
 import sys
 from pathlib import Path
 
-import numpy as np
 import torch
 
 __all__ = ["PERTURBATIONS", "pose_errors", "perturb_pose", "evaluate_refinement", "run",
@@ -174,33 +173,20 @@ def run(checkpoint, dataset, split: str = "test", scene_ids=None, refs_dir=None,
         **kw) -> dict:
     """Build the network, references, crops and renderer of ``checkpoint`` on ``dataset/split``
     and return :func:`evaluate_refinement`'s report with where it came from."""
-    from ..checkpoint import CheckpointError, build_model, check_objects, load_checkpoint
-    from ..data import bop
-    from ..data.dataset import QueryCropDataset, collate
-    from ..render import FeatureRenderer
+    from ..checkpoint import CheckpointError
+    from ..data.dataset import collate
     from ..data.meshes import load_meshes
     from ..model.bank import ReferenceBank
+    from ..render import FeatureRenderer
+    from .data import model_on_dataset, sampled_crops
 
-    ck = load_checkpoint(checkpoint)
-    obj_ids = [int(o) for o in ck["obj_ids"]]
-    infos = bop.load_models_info(bop.models_info_path(dataset))
-    check_objects(ck, [o for o in obj_ids if o in infos], f"dataset {dataset}")
-    net = build_model(ck)
+    ck, obj_ids, infos, net = model_on_dataset(checkpoint, dataset)
     asym = [o for o in obj_ids if o in infos and not infos[o].get("symmetries_discrete")
             and not infos[o].get("symmetries_continuous")]
     keep = set(obj_ids if all_objects else asym)
-    ds = QueryCropDataset(dataset, split, obj_ids, input_size=net.cfg.extractor.input_size,
-                          min_visib_fract=min_visib, train=False)
-    ds.items = [it for it in ds.items if it["obj_id"] in keep
-                and (not scene_ids or it["scene_id"] in set(int(s) for s in scene_ids))]
-    if not ds.items:
-        what = "objects" if all_objects else "asymmetric objects (--all-objects for the others)"
-        raise bop.BopError(f"{bop.split_dir(dataset, split)}: no instance of the checkpoint's {what}"
-                           f"{' in scenes ' + str(list(scene_ids)) if scene_ids else ''} with "
-                           f"visib_fract >= {min_visib}")
-    idx = list(range(len(ds)))
-    if max_items and len(idx) > max_items:
-        idx = sorted(np.random.default_rng(0).choice(len(idx), max_items, replace=False).tolist())
+    what = "objects" if all_objects else "asymmetric objects (--all-objects for the others)"
+    ds, idx = sampled_crops(dataset, split, obj_ids, net.cfg.extractor.input_size, min_visib,
+                            scene_ids, max_items, keep_objs=keep, what=what)
     refs_path = refs_dir or ck.get("refs_dir")
     if not refs_path or not Path(refs_path).is_dir():
         raise CheckpointError(f"references {refs_path!r} of {checkpoint} not found: pass --refs DIR "
