@@ -6,10 +6,12 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Literal
 
+from ..data.bop.files import MM_PER_M
 from ..geometry.encoding import GATE_AMPLITUDE
 from ..render import Variant
 
-MM = 1000.0
+MM = MM_PER_M
+"""Millimetres per metre: the scorer's unit (BOP files) per the network's (metres)."""
 METRIC_KEYS = ("add_s_0.02d", "add_s_0.05d", "add_s_0.1d", "add_s_auc", "ar_vsd", "ar_mssd",
                "ar_mspd", "ar", "num_targets", "num_estimates")
 

@@ -11,14 +11,14 @@ import math
 import os
 import time
 from pathlib import Path
-from typing import Any, Callable
+from typing import Callable
 
 import cv2
 import numpy as np
 
 from mrpe_dr.config import save_resolved, to_dict
 from mrpe_dr.data import bop
-from mrpe_dr.fsio import atomic_write_text, remove_stale_tmp
+from mrpe_dr.fsio import remove_stale_tmp
 
 from .annotate import DISTRACTOR_ID0, Annotator, _touches_border
 from .config import (_RESUMABLE_KEYS, TEST_SCENES, SynthConfig, SynthError, _diff_keys,
@@ -29,19 +29,6 @@ from .scene import MitsubaScene
 
 _PROGRESS = ".synth_progress.jsonl"
 _FORMAT_VERSION = 1
-
-
-def _save_json(path: str | os.PathLike, content: Any) -> None:
-    """Atomic JSON write (:func:`mrpe_dr.fsio.atomic_write_text`) in bop_toolkit's layout (one
-    sorted top-level entry per line)."""
-    if isinstance(content, dict):
-        items = sorted(content.items(), key=lambda kv: kv[0])
-        body = ",\n".join(f"  {json.dumps(str(k))}: {json.dumps(v, sort_keys=True)}"
-                           for k, v in items)
-        text = "{\n" + body + ("\n" if items else "") + "}\n"
-    else:
-        text = json.dumps(content, sort_keys=True, indent=1) + "\n"
-    atomic_write_text(path, text)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -224,7 +211,7 @@ def _write_scene_jsons(root: Path, split: str, scene_id: int, recs: dict[int, di
     bop.save_scene_camera(bop.scene_camera_path(root, split, scene_id), cams)
     bop.save_scene_gt(bop.scene_gt_path(root, split, scene_id), gts)
     bop.save_scene_gt_info(bop.scene_gt_info_path(root, split, scene_id), infos)
-    _save_json(Path(bop.scene_dir(root, split, scene_id)) / "scene_synth.json", syn)
+    bop.save_json(Path(bop.scene_dir(root, split, scene_id)) / "scene_synth.json", syn)
 
 
 def _save_image_files(root: Path, split: str, scene_id: int, im_id: int, out: dict,
@@ -385,7 +372,7 @@ def _write_dataset_info(root: Path, cfg: SynthConfig, objects: dict[int, SynthOb
         "fingerprint": _fingerprint(cfg),
         "stats": stats,
     }
-    _save_json(root / "dataset_info.json", info)
+    bop.save_json(root / "dataset_info.json", info)
 
 
 def generate(cfg: SynthConfig, progress: bool = True, stop_after: int | None = None,

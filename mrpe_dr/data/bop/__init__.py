@@ -56,7 +56,7 @@ from __future__ import annotations
 
 from .detections import load_detections, save_detections
 from .errors import BopError
-from .files import MM_PER_M  # noqa: F401  (not in __all__, importable as before)
+from .files import MM_PER_M, save_json  # noqa: F401  (not in __all__, importable as before)
 from .images import load_depth, load_image, load_mask, save_depth, save_image, save_mask
 from .index import load_split_index
 from .models import (compute_model_info, load_model, load_models_info, read_ply, save_models_info,

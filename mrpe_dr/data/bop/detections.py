@@ -5,7 +5,7 @@ from __future__ import annotations
 from typing import Iterable, Mapping
 
 from .errors import BopError, _arr_out, _fail, checked_number, checked_vector, required_field
-from .files import _save_json, load_json
+from .files import save_json, load_json
 
 
 # ----------------------------------------------------------------------------------------------
@@ -61,4 +61,4 @@ def save_detections(path, dets: Iterable[Mapping]) -> None:
         if "time" in e:
             d["time"] = checked_number(e["time"], path, where, "time")
         out.append(d)
-    _save_json(path, out)
+    save_json(path, out)

@@ -65,7 +65,9 @@ def _dump_json_bytes(content) -> bytes:
     return ("\n".join(lines) + "\n").encode("utf-8")
 
 
-def _save_json(path, content) -> None:
+def save_json(path, content) -> None:
+    """Atomic JSON write in bop_toolkit's ``inout.save_json`` layout (one sorted top-level entry
+    per line); BopError naming ``path`` for content that is not JSON (NaN and inf included)."""
     try:
         data = _dump_json_bytes(content)
     except (TypeError, ValueError) as e:

@@ -15,7 +15,7 @@ import numpy as np
 
 from ...fsio import atomic_replace_dir, atomic_write_bytes
 from .errors import BopError, _arr_out, _fail, checked_number, checked_vector, required_field
-from .files import (MM_PER_M, _int_keys, _json_value, _read_bytes, _save_json,
+from .files import (MM_PER_M, _int_keys, _json_value, _read_bytes, save_json,
                     load_json)
 from .paths import model_path
 
@@ -437,7 +437,7 @@ def save_models_info(path, infos: Mapping[int, Mapping]) -> None:
     for k, v in infos.items():
         oid = checked_number(k, path, "", "obj_id", integer=True)
         out[oid] = _json_value(_validate_model_info(_json_value(dict(v)), path, f"obj_id {oid}"))
-    _save_json(path, out)
+    save_json(path, out)
 
 
 # ----------------------------------------------------------------------------------------------

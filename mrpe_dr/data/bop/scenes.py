@@ -8,7 +8,7 @@ from typing import Iterable, Mapping
 import numpy as np
 
 from .errors import BopError, _arr_out, _fail, checked_number, checked_vector, required_field
-from .files import MM_PER_M, _int_keys, _json_value, _save_json, load_json
+from .files import MM_PER_M, _int_keys, _json_value, save_json, load_json
 
 
 # ----------------------------------------------------------------------------------------------
@@ -57,7 +57,7 @@ def save_scene_camera(path, data: Mapping[int, Mapping]) -> None:
             d["cam_t_w2c"] = (_arr_out(e["cam_t_w2c"], (3,), path, where, "cam_t_w2c")
                               * MM_PER_M).tolist()
         out[im_id] = d
-    _save_json(path, out)
+    save_json(path, out)
 
 
 def _gt_list(raw, path, im_id):
@@ -108,7 +108,7 @@ def save_scene_gt(path, data: Mapping[int, Iterable[Mapping]]) -> None:
                                        "cam_t_m2c") * MM_PER_M).tolist()
             lst.append(d)
         out[im_id] = lst
-    _save_json(path, out)
+    save_json(path, out)
 
 
 _GT_INFO_INT = ("px_count_all", "px_count_valid", "px_count_visib")
@@ -149,7 +149,7 @@ def save_scene_gt_info(path, data: Mapping[int, Iterable[Mapping]]) -> None:
         im_id = checked_number(im_id, path, "", "im_id", integer=True)
         out[im_id] = [_gt_info_entry({k: _json_value(v) for k, v in e.items()}, path,
                                      f"im_id {im_id} gt {gi}") for gi, e in enumerate(lst)]
-    _save_json(path, out)
+    save_json(path, out)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -158,7 +158,7 @@ def save_scene_gt_info(path, data: Mapping[int, Iterable[Mapping]]) -> None:
 def save_camera_json(path, K, width: int, height: int, depth_scale: float) -> None:
     """Dataset-level ``camera.json``: ``cx, cy, depth_scale, fx, fy, height, width``."""
     K = _arr_out(K, (3, 3), path, "camera", "K")
-    _save_json(path, {"cx": float(K[0, 2]), "cy": float(K[1, 2]),
+    save_json(path, {"cx": float(K[0, 2]), "cy": float(K[1, 2]),
                       "depth_scale": checked_number(depth_scale, path, "camera", "depth_scale", nonneg=True),
                       "fx": float(K[0, 0]), "fy": float(K[1, 1]),
                       "height": checked_number(height, path, "camera", "height", integer=True, nonneg=True),

@@ -5,7 +5,7 @@ from __future__ import annotations
 from typing import Iterable, Mapping
 
 from .errors import checked_number, required_field
-from .files import _json_value, _save_json, load_json
+from .files import _json_value, save_json, load_json
 
 
 def _target(e, path, where) -> dict:
@@ -27,5 +27,5 @@ def load_test_targets(path) -> list[dict]:
 
 def save_test_targets(path, targets: Iterable[Mapping]) -> None:
     """Write a test-targets json (list of dicts, one per line)."""
-    _save_json(path, [_target(_json_value(dict(e)), path, f"target {i}")
+    save_json(path, [_target(_json_value(dict(e)), path, f"target {i}")
                       for i, e in enumerate(targets)])
