@@ -49,7 +49,8 @@ Modules
     :mod:`~mrpe_dr.data.bop.images`, :mod:`~mrpe_dr.data.bop.results` (CSV),
     :mod:`~mrpe_dr.data.bop.detections`, :mod:`~mrpe_dr.data.bop.paths` (dataset layout),
     :mod:`~mrpe_dr.data.bop.index` (split index), :mod:`~mrpe_dr.data.bop.errors`
-    (:class:`BopError`, field checks) and :mod:`~mrpe_dr.data.bop.files` (atomic writes, JSON).
+    (:class:`BopError`, field checks), :mod:`~mrpe_dr.data.bop.checks` (is it a rotation, a
+    renderable mesh) and :mod:`~mrpe_dr.data.bop.files` (atomic writes, JSON).
 """
 
 from __future__ import annotations

@@ -14,6 +14,7 @@ from typing import Mapping
 import numpy as np
 
 from ...fsio import atomic_replace_dir, atomic_write_bytes
+from .checks import check_mesh  # faces to render, a non-zero extent
 from .errors import BopError, _arr_out, _fail, checked_number, checked_vector, required_field
 from .files import (MM_PER_M, _int_keys, _json_value, _read_bytes, save_json,
                     load_json)
@@ -308,8 +309,6 @@ def load_model(root, obj_id: int) -> dict:
     p = model_path(root, obj_id)
     if not os.path.isfile(p):
         raise BopError(f"field 'obj_id' = {obj_id}: no model file (expected {p})", p, "obj_id")
-    from ..validate import check_mesh  # faces to render, a non-zero extent
-
     return check_mesh(read_ply(p), p)
 
 

@@ -7,6 +7,7 @@ from typing import Iterable, Mapping
 
 import numpy as np
 
+from .checks import check_rotation  # a scaled or zero matrix is not a pose
 from .errors import BopError, _arr_out, _fail, checked_number, checked_vector, required_field
 from .files import MM_PER_M, _int_keys, _json_value, save_json, load_json
 
@@ -83,7 +84,6 @@ def load_scene_gt(path) -> dict[int, list[dict]]:
                                integer=True)
             d["cam_R_m2c"] = checked_vector(required_field(e, "cam_R_m2c", path, where), 9, path, where, "cam_R_m2c",
                                   "3x3 row-major").reshape(3, 3)
-            from ..validate import check_rotation  # a scaled or zero matrix is not a pose
             check_rotation(d["cam_R_m2c"], path, where, "cam_R_m2c")
             d["cam_t_m2c"] = checked_vector(required_field(e, "cam_t_m2c", path, where), 3, path, where, "cam_t_m2c",
                                   "mm") / MM_PER_M
