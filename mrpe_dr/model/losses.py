@@ -33,8 +33,8 @@ import torch
 from ..geometry import grid_loss, symmetric_poses
 from .extractor import FEATURE_SIZE
 
-__all__ = ["LossConfig", "masked_l1", "feature_losses", "feature_loss", "pose_loss", "mrpe_loss",
-           "MRPELoss", "pe_frequency_weights", "pe_channel_weights", "per_frequency_l1"]
+__all__ = ["LossConfig", "masked_l1", "feature_losses", "feature_objective", "pose_loss",
+           "mrpe_loss", "MRPELoss", "pe_frequency_weights", "pe_channel_weights", "per_frequency_l1"]
 
 
 @dataclass
@@ -201,9 +201,7 @@ def mrpe_loss(out: dict, target: dict, cfg: LossConfig | None = None,
         pose_candidates, pose_refined, and one ``pose_refined_k`` per iteration, total.
     """
     cfg = cfg or LossConfig()
-    L_G, L_E, L_M = feature_losses(out["G"], out["E"], out["mask_visib"], out["mask"], target["G"],
-                                   target["mask_visib"], target["mask"], target.get("G_weight"))
-    feat = cfg.lambda_feat * (L_G + L_E + L_M)
+    feat, (L_G, L_E, L_M) = _weighted_feature_losses(out, target, cfg)
     kw = dict(diameter=target["diameter"], crop_size=FEATURE_SIZE, sym_R=sym_R, sym_t=sym_t,
               n_xy=cfg.grid_n_xy, n_z=cfg.grid_n_z)
     L_c = pose_loss(out["R_c"], out["t_c"], target["R"], target["t"], target["K"], **kw)
@@ -221,17 +219,23 @@ def mrpe_loss(out: dict, target: dict, cfg: LossConfig | None = None,
     return total, parts
 
 
-def feature_loss(ext: dict, target: dict, cfg: LossConfig | None = None):
-    """The feature part ``lambda (L_G + L_E + L_M)`` alone, for training the extractor by itself.
-
-    ``ext``: the extractor's output (G, E, mask_visib, mask); ``target``: as for :func:`mrpe_loss`
-    (only G, mask_visib, mask are used). Returns ``(total (), parts)`` with the keys of
-    :func:`mrpe_loss` (the pose parts 0).
-    """
-    cfg = cfg or LossConfig()
+def _weighted_feature_losses(ext: dict, target: dict, cfg: LossConfig):
+    """``(lambda (L_G + L_E + L_M), (L_G, L_E, L_M))`` of the extractor's output ``ext``."""
     L_G, L_E, L_M = feature_losses(ext["G"], ext["E"], ext["mask_visib"], ext["mask"], target["G"],
                                    target["mask_visib"], target["mask"], target.get("G_weight"))
-    feat = cfg.lambda_feat * (L_G + L_E + L_M)
+    return cfg.lambda_feat * (L_G + L_E + L_M), (L_G, L_E, L_M)
+
+
+def feature_objective(ext: dict, target: dict, cfg: LossConfig | None = None):
+    """The feature part ``lambda (L_G + L_E + L_M)`` of :func:`mrpe_loss` alone, for training the
+    extractor by itself (:func:`feature_losses` gives the three terms).
+
+    ``ext``: the extractor's output (G, E, mask_visib, mask); ``target``: as for :func:`mrpe_loss`
+    (only G, mask_visib, mask and the optional G_weight are used). Returns ``(total (), parts)``
+    with the keys of :func:`mrpe_loss` (the pose parts 0).
+    """
+    cfg = cfg or LossConfig()
+    feat, (L_G, L_E, L_M) = _weighted_feature_losses(ext, target, cfg)
     parts = dict(L_G=float(L_G.detach()), L_E=float(L_E.detach()), L_M=float(L_M.detach()),
                  feat=float(feat.detach()), pose_candidates=0.0, pose_refined=0.0,
                  total=float(feat.detach()))
@@ -249,5 +253,5 @@ class MRPELoss:
         return mrpe_loss(out, target, self.cfg, sym_R, sym_t)
 
     def features_only(self, ext: dict, target: dict):
-        """:func:`feature_loss` with this loss's weights."""
-        return feature_loss(ext, target, self.cfg)
+        """:func:`feature_objective` with this loss's weights."""
+        return feature_objective(ext, target, self.cfg)
