@@ -86,8 +86,8 @@ def check_mesh(model: dict, path) -> dict:
         raise BopError("the model has no vertex (expected a triangle mesh)", path, "vertex")
     if len(faces) == 0:
         raise BopError(f"the model has {len(pts)} vertices but no face (expected a triangle "
-                           f"mesh: the renderer draws faces)", path, "face")
+                       f"mesh: the renderer draws faces)", path, "face")
     if float(np.ptp(pts, axis=0).max()) <= 0:
         raise BopError(f"all {len(pts)} vertices of the model are identical (expected a mesh "
-                           f"with a non-zero extent)", path, "vertex")
+                       f"with a non-zero extent)", path, "vertex")
     return model
