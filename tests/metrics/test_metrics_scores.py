@@ -16,6 +16,7 @@ from mrpe_dr.metrics.scores import (
     auc_posecnn,
     evaluate_split,
     gt_valid_mask,
+    localization_recall,
 )
 from mrpe_dr.metrics.errors import BOP19_VSD_TAUS, calc_errors
 
@@ -313,3 +314,61 @@ def test_error_functions_alone():
     assert _ERROR_FNS["ad"](turned, target) == [pytest.approx(0.0, abs=1e-9)]
     assert _ERROR_FNS["add"](turned, target)[0] > 10.0
     assert _ERROR_FNS["re"](turned, target) == [pytest.approx(90.0)]
+
+
+def _loc_case():
+    """Two images, hand-worked. Image (1, 1): obj 1 twice, obj 2 once; image (1, 2): obj 1 once
+    (visib 0.1) and obj 3, which is not a target. Errors are already normalized."""
+    gts = {
+        (1, 1): [
+            {"obj_id": 1, "visib_fract": 0.9},
+            {"obj_id": 1, "visib_fract": 0.5},
+            {"obj_id": 2, "visib_fract": 0.8},
+        ],
+        (1, 2): [{"obj_id": 1, "visib_fract": 0.1}, {"obj_id": 3, "visib_fract": 1.0}],
+    }
+    targets = [
+        {"scene_id": 1, "im_id": 1, "obj_id": 1, "inst_count": 2},
+        {"scene_id": 1, "im_id": 1, "obj_id": 2, "inst_count": 1},
+        {"scene_id": 1, "im_id": 2, "obj_id": 1, "inst_count": 1},
+    ]
+    errs = {
+        # est 0 (score 0.9) takes GT 0; est 1 can only take GT 1, at 0.15.
+        (1, 1, 1): [
+            {"est_id": 0, "score": 0.9, "errors": {0: [0.05], 1: [0.30]}},
+            {"est_id": 1, "score": 0.8, "errors": {0: [0.02], 1: [0.15]}},
+        ],
+        (1, 1, 2): [{"est_id": 2, "score": 0.5, "errors": {2: [0.50]}}],
+        (1, 2, 1): [{"est_id": 3, "score": 0.7, "errors": {0: [0.01]}}],
+    }
+    return errs, targets, gts
+
+
+@pytest.mark.parametrize(
+    "th, kwargs, recall, obj_recalls, n_targets",
+    [
+        # BOP19 targets: 3 of obj 1, 1 of obj 2; at 0.2 every obj-1 GT is matched.
+        (0.2, {}, 3 / 4, {1: 1.0, 2: 0.0}, 4),
+        # At 0.1 est 1's 0.15 fails and GT 0 is taken: 2 of obj 1.
+        (0.1, {}, 2 / 4, {1: 2 / 3, 2: 0.0}, 4),
+        # visib_gt_min 0.2: image 2's obj 1 (visib 0.1) is no target, and its estimate no hit.
+        (0.2, {"visib_gt_min": 0.2}, 2 / 3, {1: 1.0, 2: 0.0}, 3),
+        # n_top 1: one target per image and object, and only the best-scored estimate counts.
+        (0.2, {"n_top": 1}, 2 / 3, {1: 1.0, 2: 0.0}, 3),
+    ],
+)
+def test_localization_recall_hand_worked(th, kwargs, recall, obj_recalls, n_targets):
+    errs, targets, gts = _loc_case()
+    r = localization_recall(errs, targets, gts, th, **kwargs)
+    assert r["targets_count"] == n_targets
+    assert r["recall"] == pytest.approx(recall)
+    assert r["obj_recalls"] == pytest.approx(obj_recalls)
+    assert r["tp_count"] == round(recall * n_targets)
+
+
+def test_localization_recall_needs_every_element_below_its_threshold():
+    errs, targets, gts = _loc_case()
+    two = {k: [{**e, "errors": {g: v + [0.3] for g, v in e["errors"].items()}} for e in lst]
+           for k, lst in errs.items()}
+    assert localization_recall(two, targets, gts, [0.2, 0.2])["tp_count"] == 0
+    assert localization_recall(two, targets, gts, [0.2, 0.4])["tp_count"] == 3
