@@ -36,6 +36,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from tqdm import tqdm
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
@@ -198,6 +199,8 @@ def run(a) -> int:
     def done() -> bool:
         return step >= a.steps or (budget > 0 and t_train >= budget)
 
+    # a bar over the steps (a --minutes run may end before its last step)
+    bar = tqdm(total=a.steps, initial=step, desc=f"fit {a.name}", unit="step", dynamic_ncols=True)
     while not done():
         t0 = time.perf_counter()
         if pos + a.batch > len(perm):
@@ -217,6 +220,9 @@ def run(a) -> int:
         opt.step()
         step += 1
         t_train += time.perf_counter() - t0
+        bar.update(1)
+        if step % 10 == 0:
+            bar.set_postfix(L_G=f"{float(L_G.detach()):.3f}", min=f"{t_train / 60:.1f}")
         if step % a.eval_every == 0 or done():
             r = evaluate(net, ev, obj_ids)
             last = {"step": step, "train_s": round(t_train, 1), "lr": a.lr * f,
@@ -224,8 +230,9 @@ def run(a) -> int:
             with open(log, "a") as fh:
                 fh.write(json.dumps(last) + "\n")
             save_state(out / STATE_FILE, a, net, opt, rng, perm, pos, step, t_train)
-            print(f"{a.name} step {step} ({t_train / 60:.1f} min): L1 {r['l1']:.4f} per freq "
-                  + " / ".join(f"{x:.3f}" for x in r["pe_l1"]), flush=True)
+            bar.write(f"{a.name} step {step} ({t_train / 60:.1f} min): L1 {r['l1']:.4f} per freq "
+                      + " / ".join(f"{x:.3f}" for x in r["pe_l1"]))
+    bar.close()
     result = {"name": a.name, "args": vars(a), "obj_ids": obj_ids, "counts": counts,
               "n_params": n_params, "cpu": cpu_name(), "torch": torch.__version__, **last}
     atomic_write_text(out / "result.json", json.dumps(result, indent=1))
