@@ -1,8 +1,13 @@
-"""Batch augmentations of the training step (pure torch).
+"""Augmentations of the training crops.
 
-Occlusion augmentation (paper, "simple occlusion augmentation"; DESIGN.md method 8): the masked
-object pixels of another sample of the same batch are pasted over the query, shifted by a random
-offset. The *modal* mask of the query loses the pasted pixels (and with it the pixels where the
+Per crop (numpy, in the data loader: :class:`mrpe_dr.data.dataset.QueryCropDataset` and
+:mod:`mrpe_dr.synth.online`): the dynamic zoom-in (:func:`zoom_in_box`: the crop's centre and size
+jittered around the box) and :func:`color_jitter`. Both draw from the ``numpy`` generator they are
+given, so a crop is a pure function of its seed.
+
+Per batch (pure torch, in the training step): occlusion augmentation (paper, "simple occlusion
+augmentation"; DESIGN.md method 8): the masked object pixels of another sample of the same batch
+are pasted over the query, shifted by a random offset. The *modal* mask of the query loses the pasted pixels (and with it the pixels where the
 geometric losses are supervised); the *amodal* mask is not touched: the object is still there,
 only hidden.
 
@@ -13,9 +18,45 @@ same amount, and the image paste and the mask update agree.
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 
-__all__ = ["shift_image", "occlusion_paste"]
+from ..geometry.camera import crop_box_from_bbox
+
+__all__ = ["color_jitter", "zoom_in_box", "shift_image", "occlusion_paste"]
+
+
+def color_jitter(img: np.ndarray, rng: np.random.Generator, strength: float = 1.0) -> np.ndarray:
+    """Random brightness, contrast, per-channel gain, saturation and gamma.
+
+    Args:
+        img: (H, W, 3) float32 in [0, 1].
+    Returns:
+        (H, W, 3) float32 in [0, 1].
+    """
+    s = strength
+    out = img * rng.uniform(1 - 0.3 * s, 1 + 0.3 * s)                       # brightness
+    mean = out.mean()
+    out = (out - mean) * rng.uniform(1 - 0.3 * s, 1 + 0.3 * s) + mean       # contrast
+    out = out * rng.uniform(1 - 0.1 * s, 1 + 0.1 * s, size=3)               # colour balance
+    grey = out.mean(axis=2, keepdims=True)
+    out = grey + (out - grey) * rng.uniform(1 - 0.4 * s, 1 + 0.4 * s)       # saturation
+    out = np.clip(out, 0.0, 1.0) ** rng.uniform(1 - 0.2 * s, 1 + 0.2 * s)   # gamma
+    return np.clip(out, 0.0, 1.0).astype(np.float32)
+
+
+def zoom_in_box(bbox_xywh, crop_scale: float, rng: np.random.Generator | None = None,
+                shift: float = 0.0, scale: float = 0.0) -> np.ndarray:
+    """Square zoom-in crop (x0, y0, side, side) of a box (x, y, w, h); with ``rng`` the dynamic
+    zoom-in: the centre moves by ``U(-shift, shift) * (w, h)`` and the size scales by
+    ``1 + U(-scale, scale)`` (three draws, in that order, whatever the ranges)."""
+    x, y, w, h = (float(v) for v in bbox_xywh)
+    if rng is not None:
+        x += rng.uniform(-shift, shift) * w
+        y += rng.uniform(-shift, shift) * h
+        s = 1.0 + rng.uniform(-scale, scale)
+        x, y, w, h = x + 0.5 * w * (1 - s), y + 0.5 * h * (1 - s), w * s, h * s
+    return crop_box_from_bbox(np.array([x, y, w, h]), crop_scale)
 
 
 def shift_image(x: torch.Tensor, dx: int, dy: int) -> torch.Tensor:

@@ -25,44 +25,12 @@ import cv2
 import numpy as np
 import torch
 
-from ..geometry.camera import crop_box_from_bbox, crop_image, crop_intrinsics
+from ..geometry.camera import crop_image, crop_intrinsics
 from . import bop
+from .augment import color_jitter, zoom_in_box
 from .validate import nearest_rotation
 
-__all__ = ["QueryCropDataset", "color_jitter", "collate", "zoom_in_box"]
-
-
-def color_jitter(img: np.ndarray, rng: np.random.Generator, strength: float = 1.0) -> np.ndarray:
-    """Random brightness, contrast, per-channel gain, saturation and gamma.
-
-    Args:
-        img: (H, W, 3) float32 in [0, 1].
-    Returns:
-        (H, W, 3) float32 in [0, 1].
-    """
-    s = strength
-    out = img * rng.uniform(1 - 0.3 * s, 1 + 0.3 * s)                       # brightness
-    mean = out.mean()
-    out = (out - mean) * rng.uniform(1 - 0.3 * s, 1 + 0.3 * s) + mean       # contrast
-    out = out * rng.uniform(1 - 0.1 * s, 1 + 0.1 * s, size=3)               # colour balance
-    grey = out.mean(axis=2, keepdims=True)
-    out = grey + (out - grey) * rng.uniform(1 - 0.4 * s, 1 + 0.4 * s)       # saturation
-    out = np.clip(out, 0.0, 1.0) ** rng.uniform(1 - 0.2 * s, 1 + 0.2 * s)   # gamma
-    return np.clip(out, 0.0, 1.0).astype(np.float32)
-
-
-def zoom_in_box(bbox_xywh, crop_scale: float, rng: np.random.Generator | None = None,
-                shift: float = 0.0, scale: float = 0.0) -> np.ndarray:
-    """Square zoom-in crop (x0, y0, side, side) of a box (x, y, w, h); with ``rng`` the dynamic
-    zoom-in: the centre moves by ``U(-shift, shift) * (w, h)`` and the size scales by
-    ``1 + U(-scale, scale)`` (three draws, in that order, whatever the ranges)."""
-    x, y, w, h = (float(v) for v in bbox_xywh)
-    if rng is not None:
-        x += rng.uniform(-shift, shift) * w
-        y += rng.uniform(-shift, shift) * h
-        s = 1.0 + rng.uniform(-scale, scale)
-        x, y, w, h = x + 0.5 * w * (1 - s), y + 0.5 * h * (1 - s), w * s, h * s
-    return crop_box_from_bbox(np.array([x, y, w, h]), crop_scale)
+__all__ = ["QueryCropDataset", "collate"]
 
 
 class QueryCropDataset(torch.utils.data.Dataset):

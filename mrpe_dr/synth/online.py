@@ -216,7 +216,7 @@ class CropRenderer:
         mask_feat (F,F) float32 (modal masks), box (4,) the crop in the full image, K (3,3) of
         the full image, R (3,3), t (3,) metres, obj_id, visib_fract, tries, layout (the
         :class:`Layout`))."""
-        from mrpe_dr.data.dataset import zoom_in_box
+        from mrpe_dr.data.augment import zoom_in_box
         from mrpe_dr.geometry.camera import crop_intrinsics
 
         for tries in range(1, max_tries + 1):
@@ -321,7 +321,7 @@ class OnlineCropDataset(torch.utils.data.Dataset):
         return self._renderer
 
     def __getitem__(self, idx) -> dict:
-        from mrpe_dr.data.dataset import color_jitter
+        from mrpe_dr.data.augment import color_jitter
         from mrpe_dr.geometry.camera import crop_intrinsics
 
         epoch = self.epoch

@@ -1,8 +1,83 @@
-"""Occlusion augmentation: amodal untouched, modal shrinks exactly where the paste lands."""
+"""Augmentations: the dynamic zoom-in and the colour jitter against hand-worked cases; occlusion
+augmentation: amodal untouched, modal shrinks exactly where the paste lands."""
 
+import numpy as np
+import pytest
 import torch
 
-from mrpe_dr.data.augment import occlusion_paste, shift_image
+from mrpe_dr.data.augment import color_jitter, occlusion_paste, shift_image, zoom_in_box
+from mrpe_dr.geometry.camera import crop_box_from_bbox
+
+
+class _Draws:
+    """A stand-in for ``np.random.Generator``: ``uniform`` returns the given draws in order and
+    records the ranges it was asked for."""
+
+    def __init__(self, *draws):
+        self.draws, self.ranges = list(draws), []
+
+    def uniform(self, low, high):
+        self.ranges.append((low, high))
+        return self.draws.pop(0)
+
+
+def test_zoom_in_box_without_rng_is_the_plain_crop():
+    box = np.array([100.0, 50.0, 40.0, 20.0])
+    np.testing.assert_allclose(zoom_in_box(box, 1.5), crop_box_from_bbox(box, 1.5))
+    np.testing.assert_allclose(zoom_in_box(box, 1.5), [90.0, 30.0, 60.0, 60.0])
+
+
+def test_zoom_in_box_hand_worked():
+    # box (100, 50, 40, 20), centre (120, 60). Draws: x +0.1 w = +4, y -0.05 h = -1, size x1.1.
+    # New box 44 x 22 around (124, 59); crop side 1.5 * 44 = 66, so x0 = 124 - 33, y0 = 59 - 33.
+    rng = _Draws(0.1, -0.05, 0.1)
+    out = zoom_in_box([100.0, 50.0, 40.0, 20.0], 1.5, rng, shift=0.1, scale=0.2)
+    np.testing.assert_allclose(out, [91.0, 26.0, 66.0, 66.0])
+    assert rng.ranges == [(-0.1, 0.1), (-0.1, 0.1), (-0.2, 0.2)]
+    # three draws whatever the ranges, so the stream after it does not depend on them
+    rng = _Draws(0.0, 0.0, 0.0)
+    np.testing.assert_allclose(zoom_in_box([100.0, 50.0, 40.0, 20.0], 1.5, rng), [90.0, 30.0, 60.0, 60.0])
+    assert len(rng.ranges) == 3
+
+
+def test_zoom_in_box_stays_within_its_ranges():
+    rng = np.random.default_rng(0)
+    for _ in range(200):
+        x0, y0, side, _ = zoom_in_box([100.0, 50.0, 40.0, 20.0], 1.5, rng, shift=0.15, scale=0.15)
+        cx, cy = x0 + side / 2, y0 + side / 2
+        assert abs(cx - 120.0) <= 0.15 * 40 * 1.15 + 1e-9 and abs(cy - 60.0) <= 0.15 * 20 * 1.15 + 1e-9
+        assert 60.0 * 0.85 - 1e-9 <= side <= 60.0 * 1.15 + 1e-9
+
+
+def test_color_jitter_strength_zero_is_the_identity():
+    img = np.random.default_rng(1).random((8, 8, 3), dtype=np.float32)
+    np.testing.assert_allclose(color_jitter(img, np.random.default_rng(2), 0.0), img, atol=1e-6)
+
+
+@pytest.mark.parametrize("strength", [0.5, 1.0, 2.0])
+def test_color_jitter_range_dtype_and_seed(strength):
+    img = np.random.default_rng(1).random((8, 8, 3), dtype=np.float32)
+    a = color_jitter(img, np.random.default_rng(3), strength)
+    b = color_jitter(img, np.random.default_rng(3), strength)
+    assert a.dtype == np.float32 and a.shape == img.shape
+    assert a.min() >= 0.0 and a.max() <= 1.0
+    np.testing.assert_array_equal(a, b)  # a pure function of the generator's state
+    assert not np.allclose(a, img, atol=1e-3)
+
+
+def test_color_jitter_brightness_alone_hand_worked():
+    # the brightness draw 1.2, every other draw 1 (contrast, gains, saturation, gamma): 0.5 -> 0.6
+    img = np.full((4, 4, 3), 0.5, dtype=np.float32)
+
+    class G:
+        calls = 0
+
+        def uniform(self, low, high, size=None):
+            G.calls += 1
+            v = {1: 1.2}.get(G.calls, 1.0)  # brightness x1.2, everything else 1
+            return np.full(size, v) if size else v
+
+    np.testing.assert_allclose(color_jitter(img, G(), 1.0), 0.6, atol=1e-6)
 
 
 def _batch():
