@@ -199,40 +199,46 @@ def run(a) -> int:
     def done() -> bool:
         return step >= a.steps or (budget > 0 and t_train >= budget)
 
-    # a bar over the steps (a --minutes run may end before its last step)
-    bar = tqdm(total=a.steps, initial=step, desc=f"fit {a.name}", unit="step", dynamic_ncols=True)
-    while not done():
-        t0 = time.perf_counter()
-        if pos + a.batch > len(perm):
-            perm, pos = rng.permutation(len(idx)), 0
-        rows = perm[pos:pos + a.batch] if len(perm) >= a.batch else rng.choice(len(idx), a.batch)
-        pos += a.batch
-        b = data.batch(rows, step)
-        f = lr_factor(ocfg, step, t_train / budget if budget > 0 else None)
-        for g in opt.param_groups:
-            g["lr"] = a.lr * f
-        o = net(b["image"], b["obj_index"])
-        G_gt = positional_encoding_image(b["coords"], b["mask"], N_FREQS)
-        L_G, L_E, L_M = feature_losses(o["G"], o["E"], o["mask_visib"], o["mask"], G_gt, b["modal"], b["mask"])
-        opt.zero_grad(set_to_none=True)
-        (20.0 * (L_G + L_E + L_M)).backward()
-        gn = torch.nn.utils.clip_grad_norm_(net.parameters(), 10.0)
-        opt.step()
-        step += 1
-        t_train += time.perf_counter() - t0
-        bar.update(1)
-        if step % 10 == 0:
-            bar.set_postfix(L_G=f"{float(L_G.detach()):.3f}", min=f"{t_train / 60:.1f}")
-        if step % a.eval_every == 0 or done():
-            r = evaluate(net, ev, obj_ids)
-            last = {"step": step, "train_s": round(t_train, 1), "lr": a.lr * f,
-                    "L_G_batch": round(float(L_G.detach()), 4), "grad_norm": round(float(gn), 3), **r}
-            with open(log, "a") as fh:
-                fh.write(json.dumps(last) + "\n")
-            save_state(out / STATE_FILE, a, net, opt, rng, perm, pos, step, t_train)
-            bar.write(f"{a.name} step {step} ({t_train / 60:.1f} min): L1 {r['l1']:.4f} per freq "
-                      + " / ".join(f"{x:.3f}" for x in r["pe_l1"]))
-    bar.close()
+    # a bar over the steps, or over the step-time seconds of a --minutes budget
+    bar = (tqdm(total=round(budget), initial=min(round(t_train), round(budget)), unit="s",
+                desc=f"fit {a.name}", dynamic_ncols=True) if budget > 0 else
+           tqdm(total=a.steps, initial=step, unit="step", desc=f"fit {a.name}", dynamic_ncols=True))
+    try:
+        while not done():
+            t0 = time.perf_counter()
+            if pos + a.batch > len(perm):
+                perm, pos = rng.permutation(len(idx)), 0
+            rows = perm[pos:pos + a.batch] if len(perm) >= a.batch else rng.choice(len(idx), a.batch)
+            pos += a.batch
+            b = data.batch(rows, step)
+            f = lr_factor(ocfg, step, t_train / budget if budget > 0 else None)
+            for g in opt.param_groups:
+                g["lr"] = a.lr * f
+            o = net(b["image"], b["obj_index"])
+            G_gt = positional_encoding_image(b["coords"], b["mask"], N_FREQS)
+            L_G, L_E, L_M = feature_losses(o["G"], o["E"], o["mask_visib"], o["mask"], G_gt, b["modal"], b["mask"])
+            opt.zero_grad(set_to_none=True)
+            (20.0 * (L_G + L_E + L_M)).backward()
+            gn = torch.nn.utils.clip_grad_norm_(net.parameters(), 10.0)
+            opt.step()
+            step += 1
+            dt = time.perf_counter() - t0
+            t_train += dt
+            bar.update(dt if budget > 0 else 1)
+            if step % 10 == 0:
+                bar.set_postfix(L_G=f"{float(L_G.detach()):.3f}", min=f"{t_train / 60:.1f}")
+            if step % a.eval_every == 0 or done():
+                r = evaluate(net, ev, obj_ids)
+                last = {"step": step, "train_s": round(t_train, 1), "lr": a.lr * f,
+                        "L_G_batch": round(float(L_G.detach()), 4), "grad_norm": round(float(gn), 3), **r}
+                with open(log, "a") as fh:
+                    fh.write(json.dumps(last) + "\n")
+                save_state(out / STATE_FILE, a, net, opt, rng, perm, pos, step, t_train)
+                bar.write(f"{a.name} step {step} ({t_train / 60:.1f} min): L1 {r['l1']:.4f} per freq "
+                          + " / ".join(f"{x:.3f}" for x in r["pe_l1"]), file=sys.stdout)
+                sys.stdout.flush()  # a log file must show it now, not at exit
+    finally:
+        bar.close()
     result = {"name": a.name, "args": vars(a), "obj_ids": obj_ids, "counts": counts,
               "n_params": n_params, "cpu": cpu_name(), "torch": torch.__version__, **last}
     atomic_write_text(out / "result.json", json.dumps(result, indent=1))
