@@ -7,9 +7,9 @@ given, so a crop is a pure function of its seed.
 
 Per batch (pure torch, in the training step): occlusion augmentation (paper, "simple occlusion
 augmentation"; DESIGN.md method 8): the masked object pixels of another sample of the same batch
-are pasted over the query, shifted by a random offset. The *modal* mask of the query loses the pasted pixels (and with it the pixels where the
-geometric losses are supervised); the *amodal* mask is not touched: the object is still there,
-only hidden.
+are pasted over the query, shifted by a random offset. The *modal* mask of the query loses the
+pasted pixels (and with it the pixels where the geometric losses are supervised); the *amodal*
+mask is not touched: the object is still there, only hidden.
 
 Shifts are whole feature pixels (``input_size / feat_size`` input pixels each), so the occluder
 at feature resolution is exactly the other sample's feature-resolution modal mask shifted by the

@@ -36,17 +36,24 @@ def test_zoom_in_box_hand_worked():
     assert rng.ranges == [(-0.1, 0.1), (-0.1, 0.1), (-0.2, 0.2)]
     # three draws whatever the ranges, so the stream after it does not depend on them
     rng = _Draws(0.0, 0.0, 0.0)
-    np.testing.assert_allclose(zoom_in_box([100.0, 50.0, 40.0, 20.0], 1.5, rng), [90.0, 30.0, 60.0, 60.0])
+    out = zoom_in_box([100.0, 50.0, 40.0, 20.0], 1.5, rng)
+    np.testing.assert_allclose(out, [90.0, 30.0, 60.0, 60.0])
     assert len(rng.ranges) == 3
 
 
 def test_zoom_in_box_stays_within_its_ranges():
+    # shift 0.1 and scale 0.3 differ, so swapped arguments fail; the centre moves by at most
+    # 0.1 (w, h) = (4, 2) whatever the size draw, the side stays within 60 (1 -+ 0.3)
     rng = np.random.default_rng(0)
-    for _ in range(200):
-        x0, y0, side, _ = zoom_in_box([100.0, 50.0, 40.0, 20.0], 1.5, rng, shift=0.15, scale=0.15)
-        cx, cy = x0 + side / 2, y0 + side / 2
-        assert abs(cx - 120.0) <= 0.15 * 40 * 1.15 + 1e-9 and abs(cy - 60.0) <= 0.15 * 20 * 1.15 + 1e-9
-        assert 60.0 * 0.85 - 1e-9 <= side <= 60.0 * 1.15 + 1e-9
+    sides, dxs = [], []
+    for _ in range(400):
+        x0, y0, side, _ = zoom_in_box([100.0, 50.0, 40.0, 20.0], 1.5, rng, shift=0.1, scale=0.3)
+        dx, dy = x0 + side / 2 - 120.0, y0 + side / 2 - 60.0
+        assert abs(dx) <= 4.0 + 1e-9 and abs(dy) <= 2.0 + 1e-9
+        sides.append(side)
+        dxs.append(dx)
+    assert 42.0 - 1e-9 <= min(sides) < 45.0 and 75.0 < max(sides) <= 78.0 + 1e-9
+    assert min(dxs) < -3.5 and max(dxs) > 3.5
 
 
 def test_color_jitter_strength_zero_is_the_identity():
@@ -65,19 +72,39 @@ def test_color_jitter_range_dtype_and_seed(strength):
     assert not np.allclose(a, img, atol=1e-3)
 
 
-def test_color_jitter_brightness_alone_hand_worked():
-    # the brightness draw 1.2, every other draw 1 (contrast, gains, saturation, gamma): 0.5 -> 0.6
-    img = np.full((4, 4, 3), 0.5, dtype=np.float32)
+class _Fixed:
+    """A stand-in generator whose k-th ``uniform`` call returns ``draws[k]`` (default 1)."""
 
-    class G:
-        calls = 0
+    def __init__(self, draws):
+        self.draws, self.calls = draws, 0
 
-        def uniform(self, low, high, size=None):
-            G.calls += 1
-            v = {1: 1.2}.get(G.calls, 1.0)  # brightness x1.2, everything else 1
-            return np.full(size, v) if size else v
+    def uniform(self, low, high, size=None):
+        v = self.draws.get(self.calls, 1.0)
+        self.calls += 1
+        return np.broadcast_to(np.asarray(v, dtype=np.float64), size).copy() if size else v
 
-    np.testing.assert_allclose(color_jitter(img, G(), 1.0), 0.6, atol=1e-6)
+
+# two pixels (0.2, 0.4, 0.6) and (0.6, 0.4, 0.2); one step at a time, worked by hand. Draws, in
+# order: 0 brightness, 1 contrast, 2 the three gains, 3 saturation, 4 gamma.
+_TWO = np.array([[[0.2, 0.4, 0.6], [0.6, 0.4, 0.2]]], dtype=np.float32)
+
+
+@pytest.mark.parametrize("draws, expected", [
+    # brightness x1.5: every value x1.5, clipped at 1 only at the end
+    ({0: 1.5}, [[0.3, 0.6, 0.9], [0.9, 0.6, 0.3]]),
+    # contrast x2 about the image mean 0.4: 0.4 + 2 (x - 0.4)
+    ({1: 2.0}, [[0.0, 0.4, 0.8], [0.8, 0.4, 0.0]]),
+    # gains (1, 1, 0.5): the third channel halves
+    ({2: [1.0, 1.0, 0.5]}, [[0.2, 0.4, 0.3], [0.6, 0.4, 0.1]]),
+    # saturation x0.5 about each pixel's grey (0.4 for both): 0.4 + 0.5 (x - 0.4)
+    ({3: 0.5}, [[0.3, 0.4, 0.5], [0.5, 0.4, 0.3]]),
+    # gamma 2: x ** 2
+    ({4: 2.0}, [[0.04, 0.16, 0.36], [0.36, 0.16, 0.04]]),
+])
+def test_color_jitter_each_step_hand_worked(draws, expected):
+    rng = _Fixed(draws)
+    np.testing.assert_allclose(color_jitter(_TWO, rng, 1.0), [expected], atol=1e-6)
+    assert rng.calls == 5
 
 
 def _batch():
