@@ -36,7 +36,6 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from tqdm import tqdm
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
@@ -50,6 +49,7 @@ from mrpe_dr.render import FeatureRenderer  # noqa: E402
 from mrpe_dr.runs import cpu_name  # noqa: E402
 from mrpe_dr.data.meshes import load_meshes  # noqa: E402
 from mrpe_dr.train import OptimConfig, lr_factor  # noqa: E402
+from mrpe_dr.train.log import advance_bar, progress_bar  # noqa: E402
 
 N_FREQS = 5
 EVAL_PER_OBJECT = 64
@@ -199,10 +199,7 @@ def run(a) -> int:
     def done() -> bool:
         return step >= a.steps or (budget > 0 and t_train >= budget)
 
-    # a bar over the steps, or over the step-time seconds of a --minutes budget
-    bar = (tqdm(total=round(budget), initial=min(round(t_train), round(budget)), unit="s",
-                desc=f"fit {a.name}", dynamic_ncols=True) if budget > 0 else
-           tqdm(total=a.steps, initial=step, unit="step", desc=f"fit {a.name}", dynamic_ncols=True))
+    bar = progress_bar(a.steps, step, budget, t_train, f"fit {a.name}")
     try:
         while not done():
             t0 = time.perf_counter()
@@ -222,9 +219,8 @@ def run(a) -> int:
             gn = torch.nn.utils.clip_grad_norm_(net.parameters(), 10.0)
             opt.step()
             step += 1
-            dt = time.perf_counter() - t0
-            t_train += dt
-            bar.update(dt if budget > 0 else 1)
+            t_train += time.perf_counter() - t0
+            advance_bar(bar, budget, t_train)
             if step % 10 == 0:
                 bar.set_postfix(L_G=f"{float(L_G.detach()):.3f}", min=f"{t_train / 60:.1f}")
             if step % a.eval_every == 0 or done():

@@ -9,7 +9,24 @@ from pathlib import Path
 
 from ..fsio import atomic_write_text
 
-__all__ = ["append_jsonl", "last_logged_step", "truncate_log", "plot_log"]
+__all__ = ["append_jsonl", "last_logged_step", "truncate_log", "plot_log", "progress_bar",
+           "advance_bar"]
+
+
+def progress_bar(steps: int, step: int, budget_s: float, train_s: float, desc: str):
+    """A tqdm bar over ``steps`` from ``step``, or, with a time budget (``budget_s > 0``), over
+    the budget's seconds from ``train_s``; move it on with :func:`advance_bar`."""
+    from tqdm import tqdm
+
+    if budget_s > 0:
+        return tqdm(total=round(budget_s), initial=min(round(train_s), round(budget_s)),
+                    desc=f"{desc} (s)", dynamic_ncols=True)
+    return tqdm(total=steps, initial=step, desc=desc, dynamic_ncols=True)
+
+
+def advance_bar(bar, budget_s: float, train_s: float) -> None:
+    """One step on a :func:`progress_bar`: +1, or up to ``train_s`` seconds under a budget."""
+    bar.update(round(train_s) - bar.n if budget_s > 0 else 1)
 
 
 def append_jsonl(path: Path, row: dict) -> None:

@@ -31,7 +31,7 @@ from ..model import MRPE, ReferenceBank
 from ..model.extractor import FEATURE_SIZE
 from ..model.losses import MRPELoss
 from .config import RESUMABLE_KEYS, TrainConfig
-from .log import append_jsonl, last_logged_step, plot_log, truncate_log
+from .log import advance_bar, append_jsonl, last_logged_step, plot_log, progress_bar, truncate_log
 from .schedule import OCCLUSION_SEED_STRIDE, StepSampler, lr_factor, lr_lambda
 
 __all__ = ["Trainer", "freeze_batchnorm", "set_adamw_fused", "sigterm_as_interrupt"]
@@ -506,13 +506,9 @@ class Trainer:
 
     def _progress_bar(self):
         """A tqdm bar over the steps, or over the time budget's seconds."""
-        from tqdm import tqdm
-
         cfg = self.cfg
-        if cfg.optim.time_budget_min > 0:  # a bar over the budget's seconds
-            return tqdm(total=round(60 * cfg.optim.time_budget_min), initial=round(self.train_time),
-                        desc="train (s)", dynamic_ncols=True)
-        return tqdm(total=cfg.optim.steps, initial=self.step, desc="train", dynamic_ncols=True)
+        return progress_bar(cfg.optim.steps, self.step, 60 * cfg.optim.time_budget_min,
+                            self.train_time, "train")
 
     def _timed_step(self, it) -> dict:
         """One step on the loader's next batch; returns its log line (losses, lr, times)."""
@@ -537,8 +533,7 @@ class Trainer:
         """Rank 0 after a step: the bar, the log line, the checkpoint and the snapshot."""
         cfg = self.cfg
         if bar is not None:
-            bar.update(1 if cfg.optim.time_budget_min <= 0
-                       else round(self.train_time) - bar.n)
+            advance_bar(bar, 60 * cfg.optim.time_budget_min, self.train_time)
             bar.set_postfix(loss=f"{last['total']:.3f}", feat=f"{last['feat']:.3f}",
                             cand=f"{last['pose_candidates']:.3f}",
                             ref=f"{last['pose_refined']:.3f}", s_step=f"{last['s_per_step']:.2f}")
