@@ -10,15 +10,16 @@ from mrpe_dr.geometry.camera import crop_box_from_bbox
 
 
 class _Draws:
-    """A stand-in for ``np.random.Generator``: ``uniform`` returns the given draws in order and
-    records the ranges it was asked for."""
+    """A stand-in for ``np.random.Generator``: ``uniform`` returns the given draws in order
+    (``size`` broadcasts one) and records the ranges it was asked for."""
 
     def __init__(self, *draws):
         self.draws, self.ranges = list(draws), []
 
-    def uniform(self, low, high):
+    def uniform(self, low, high, size=None):
         self.ranges.append((low, high))
-        return self.draws.pop(0)
+        v = self.draws.pop(0)
+        return np.broadcast_to(np.asarray(v, dtype=np.float64), size).copy() if size else v
 
 
 def test_zoom_in_box_without_rng_is_the_plain_crop():
@@ -72,18 +73,6 @@ def test_color_jitter_range_dtype_and_seed(strength):
     assert not np.allclose(a, img, atol=1e-3)
 
 
-class _Fixed:
-    """A stand-in generator whose k-th ``uniform`` call returns ``draws[k]`` (default 1)."""
-
-    def __init__(self, draws):
-        self.draws, self.calls = draws, 0
-
-    def uniform(self, low, high, size=None):
-        v = self.draws.get(self.calls, 1.0)
-        self.calls += 1
-        return np.broadcast_to(np.asarray(v, dtype=np.float64), size).copy() if size else v
-
-
 # two pixels (0.2, 0.4, 0.6) and (0.6, 0.4, 0.2); one step at a time, worked by hand. Draws, in
 # order: 0 brightness, 1 contrast, 2 the three gains, 3 saturation, 4 gamma.
 _TWO = np.array([[[0.2, 0.4, 0.6], [0.6, 0.4, 0.2]]], dtype=np.float32)
@@ -102,9 +91,9 @@ _TWO = np.array([[[0.2, 0.4, 0.6], [0.6, 0.4, 0.2]]], dtype=np.float32)
     ({4: 2.0}, [[0.04, 0.16, 0.36], [0.36, 0.16, 0.04]]),
 ])
 def test_color_jitter_each_step_hand_worked(draws, expected):
-    rng = _Fixed(draws)
+    rng = _Draws(*(draws.get(k, 1.0) for k in range(5)))  # every other draw 1
     np.testing.assert_allclose(color_jitter(_TWO, rng, 1.0), [expected], atol=1e-6)
-    assert rng.calls == 5
+    assert len(rng.ranges) == 5
 
 
 def _batch():
