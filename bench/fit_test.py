@@ -1,7 +1,8 @@
 """Fit test: can the extractor fit a fixed training set? Where does capacity bind? (issue 28)
 
     python bench/fit_test.py --name NAME [--dataset data/demo] [--per-object 256] [--objs 2]
-        [--mode none|tail|decoder|extractor] [--width 1.0] [--aug] [--steps 1500 | --minutes M]
+        [--mode none|tail|decoder|extractor] [--width 1.0] [--aug] [--occlusion]
+        [--steps 1500 | --minutes M]
         [--lr 1e-3] [--eval-every 250] [--out runs/fit]
     python bench/fit_test.py --table [--out runs/fit]
 
@@ -10,7 +11,9 @@ with N = 5) on the feature losses ``lambda (L_G + L_E + L_M)`` over a **fixed** 
 crops: the first ``--per-object`` instances of each object of ``train_pbr`` (dataset order,
 ``visib_fract >= 0.2``), cropped around the ground-truth ``bbox_visib`` without jitter, their
 ground truth rendered once. ``--aug`` adds the training augmentations (dynamic zoom-in and
-colour jitter, seeded per step: the set stays the same instances, the crops vary). AdamW with
+colour jitter, seeded per step: the set stays the same instances, the crops vary);
+``--occlusion`` adds the training's occlusion paste (another crop of the batch pasted over each
+with probability 0.5, seeded per step as the trainer seeds it). AdamW with
 warm-up and a cosine over ``--steps`` (or over ``--minutes`` of step time), batch 16.
 
 Every ``--eval-every`` steps and at the end it scores the **training** set itself, in eval mode
@@ -40,6 +43,7 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from mrpe_dr.data import bop  # noqa: E402
+from mrpe_dr.data.augment import occlusion_paste  # noqa: E402
 from mrpe_dr.data.dataset import QueryCropDataset, collate  # noqa: E402
 from mrpe_dr.fsio import atomic_open, atomic_write_text  # noqa: E402
 from mrpe_dr.geometry.encoding import positional_encoding_image  # noqa: E402
@@ -49,6 +53,7 @@ from mrpe_dr.render import FeatureRenderer  # noqa: E402
 from mrpe_dr.runs import cpu_name  # noqa: E402
 from mrpe_dr.data.meshes import load_meshes  # noqa: E402
 from mrpe_dr.train import OptimConfig, lr_factor  # noqa: E402
+from mrpe_dr.train.schedule import OCCLUSION_SEED_STRIDE  # noqa: E402
 from mrpe_dr.train.log import advance_bar, progress_bar  # noqa: E402
 
 N_FREQS = 5
@@ -77,7 +82,8 @@ def scale_widths(w: float) -> dict:
 
 class FixedSet:
     """The fixed training set: crops of ``ds`` at ``idx`` and their rendered ground truth
-    (coords (N,3,64,64), amodal (N,1,64,64), modal (N,1,64,64)); with ``aug`` the crops (and their
+    (coords (N,3,64,64), amodal (N,1,64,64), modal (N,1,64,64)), and the modal mask at input
+    size (``mask_in``, (N,1,128,128), what the occlusion paste cuts out); with ``aug`` the crops (and their
     ground truth) are drawn again per step from the augmenting dataset ``ds_aug``."""
 
     def __init__(self, ds, ds_aug, idx, renderer, aug: bool):
@@ -90,7 +96,8 @@ class FixedSet:
             b = collate([ds[(i, epoch)] if ds.train else ds[i] for i in idx[s:s + 64]])
             gt = self.renderer.render(b["obj_id"], b["R"], b["t"], b["K"], 64, 64)
             out.append({"image": b["image"], "obj_index": b["obj_index"], "coords": gt["coords"],
-                        "mask": gt["mask"], "modal": b["mask_visib"] * gt["mask"]})
+                        "mask": gt["mask"], "modal": b["mask_visib"] * gt["mask"],
+                        "mask_in": b["mask_visib_in"]})
         return {k: torch.cat([o[k] for o in out]) for k in out[0]}
 
     def batch(self, rows: np.ndarray, step: int) -> dict:
@@ -124,8 +131,10 @@ def evaluate(net, data: dict, obj_ids: list[int]) -> dict:
 
 STATE_FILE = "state.pt"
 # arguments that define a run: a resume with any of them changed would be another run
-RUN_ARGS = ("dataset", "objs", "per_object", "mode", "width", "aug", "steps", "minutes", "batch",
-            "lr", "eval_every", "seed")
+RUN_ARGS = ("dataset", "objs", "per_object", "mode", "width", "aug", "occlusion", "steps", "minutes",
+            "batch", "lr", "eval_every", "seed")
+# what a state saved before an argument existed ran with
+ARG_DEFAULTS = {"occlusion": False}
 
 
 def save_state(path: Path, a, net, opt, rng, perm, pos: int, step: int, t_train: float) -> None:
@@ -144,9 +153,10 @@ def load_state(path: Path, a) -> dict | None:
         return None
     st = torch.load(path, weights_only=False)
     for k in RUN_ARGS:
-        if st["args"].get(k) != getattr(a, k):
+        saved = st["args"].get(k, ARG_DEFAULTS.get(k))
+        if saved != getattr(a, k):
             raise SystemExit(f"fit-test: {path} belongs to a run with --{k.replace('_', '-')} "
-                             f"{st['args'].get(k)!r}, not {getattr(a, k)!r}; pick another --name "
+                             f"{saved!r}, not {getattr(a, k)!r}; pick another --name "
                              f"or delete {path.parent}")
     return st
 
@@ -164,7 +174,7 @@ def run(a) -> int:
     idx = choose_items(ds, obj_ids, a.per_object)
     counts = {o: sum(1 for i in idx if int(ds.items[i]["obj_id"]) == o) for o in obj_ids}
     print(f"fit-test {a.name}: {len(idx)} crops ({counts}), mode {a.mode}, width {a.width}, "
-          f"aug {a.aug}", flush=True)
+          f"aug {a.aug}, occlusion {a.occlusion}", flush=True)
     data = FixedSet(ds, ds_aug, idx, renderer, a.aug)
     ev_rows = [i for j, o in enumerate(obj_ids)
                for i in [k for k, g in enumerate(idx) if int(ds.items[g]["obj_id"]) == o][:EVAL_PER_OBJECT]]
@@ -211,9 +221,13 @@ def run(a) -> int:
             f = lr_factor(ocfg, step, t_train / budget if budget > 0 else None)
             for g in opt.param_groups:
                 g["lr"] = a.lr * f
-            o = net(b["image"], b["obj_index"])
+            image, modal = b["image"], b["modal"]
+            if a.occlusion:  # as the trainer does it (one rank): another crop over half the queries
+                g = torch.Generator().manual_seed(a.seed * OCCLUSION_SEED_STRIDE + step)
+                image, modal, _ = occlusion_paste(image, b["mask_in"], modal, g, prob=0.5)
+            o = net(image, b["obj_index"])
             G_gt = positional_encoding_image(b["coords"], b["mask"], N_FREQS)
-            L_G, L_E, L_M = feature_losses(o["G"], o["E"], o["mask_visib"], o["mask"], G_gt, b["modal"], b["mask"])
+            L_G, L_E, L_M = feature_losses(o["G"], o["E"], o["mask_visib"], o["mask"], G_gt, modal, b["mask"])
             opt.zero_grad(set_to_none=True)
             (20.0 * (L_G + L_E + L_M)).backward()
             gn = torch.nn.utils.clip_grad_norm_(net.parameters(), 10.0)
@@ -249,8 +263,9 @@ def table(root: Path) -> str:
         r = json.loads(p.read_text())
         a = r["args"]
         per = " ".join(f"{o}:{np.mean(v['pe_l1']):.3f}" for o, v in r["per_object"].items())
+        aug = ("yes" if a["aug"] else "no") + (" + occlusion" if a.get("occlusion") else "")
         rows.append(f"| {r['name']} | {len(r['obj_ids'])} | {a['per_object']} | {a['mode']} | {a['width']} | "
-                    f"{'yes' if a['aug'] else 'no'} | {r['n_params'] / 1e6:.2f} | {r['step']} | "
+                    f"{aug} | {r['n_params'] / 1e6:.2f} | {r['step']} | "
                     f"{r['train_s'] / 60:.1f} | **{r['l1']:.4f}** | "
                     + " / ".join(f"{x:.3f}" for x in r["pe_l1"]) + f" | {per} |")
     head = ("| run | objects | crops / object | mode | width | aug | params (M) | steps | min | "
@@ -270,6 +285,8 @@ def main(argv=None) -> int:
                    help="model.extractor.per_object")
     p.add_argument("--width", type=float, default=1.0, help="encoder and decoder width multiplier")
     p.add_argument("--aug", action="store_true", help="dynamic zoom-in and colour jitter per step")
+    p.add_argument("--occlusion", action="store_true",
+                   help="the training's occlusion paste per step (probability 0.5)")
     p.add_argument("--steps", type=int, default=1500, help="training steps (the cosine's length)")
     p.add_argument("--minutes", type=float, default=0.0, help="budget of step time (0: --steps)")
     p.add_argument("--batch", type=int, default=16)

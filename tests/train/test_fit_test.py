@@ -95,3 +95,30 @@ def test_resume_with_other_arguments_is_refused(tiny_ds, tmp_path):
     assert ft.main(_argv(root, out, "run")) == 0
     with pytest.raises(SystemExit, match="--per-object 2, not 3"):
         ft.main(_argv(root, out, "run", per_object=3))
+
+
+def test_occlusion_paste_changes_the_training(tiny_ds, tmp_path, capsys):
+    """--occlusion pastes another crop over the queries: the same run without it logs other
+    losses; the table names it."""
+    root, out = tiny_ds["root"], tmp_path / "fit"
+    assert ft.main(_argv(root, out, "plain")) == 0
+    assert ft.main(_argv(root, out, "occl") + ["--occlusion"]) == 0
+    plain, occl = _log(out, "plain"), _log(out, "occl")
+    assert [r["step"] for r in occl] == [3, 6]
+    assert [r["L_G_batch"] for r in occl] != [r["L_G_batch"] for r in plain]
+    capsys.readouterr()
+    assert ft.main(["--table", "--out", str(out)]) == 0
+    assert "| no + occlusion |" in capsys.readouterr().out
+
+
+def test_state_saved_before_occlusion_existed_resumes(tiny_ds, tmp_path):
+    """A state written before --occlusion existed has no such argument: it ran without it."""
+    root, out = tiny_ds["root"], tmp_path / "fit"
+    assert ft.main(_argv(root, out, "old")) == 0
+    path = out / "old" / "state.pt"
+    st = torch.load(path, weights_only=False)
+    del st["args"]["occlusion"]
+    torch.save(st, path)
+    assert ft.main(_argv(root, out, "old")) == 0
+    with pytest.raises(SystemExit, match="--occlusion False, not True"):
+        ft.main(_argv(root, out, "old") + ["--occlusion"])
