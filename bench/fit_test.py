@@ -4,6 +4,7 @@
         [--mode none|tail|decoder|extractor] [--width 1.0] [--aug] [--occlusion]
         [--steps 1500 | --minutes M]
         [--lr 1e-3] [--eval-every 250] [--out runs/fit]
+    python bench/fit_test.py --name NAME --score-test [--score-items 100]
     python bench/fit_test.py --table [--out runs/fit]
 
 Trains the feature extractor alone (the CPU default network at 128x128, fp32, feature 'pe'
@@ -23,6 +24,13 @@ predicting 0. The run writes ``<out>/<name>/log.jsonl`` (one line per evaluation
 ``result.json`` (the last evaluation, the arguments, parameter count, steps, seconds, CPU), and
 at every evaluation ``state.pt``: a run stopped midway resumes from its last evaluation when it
 is started again with the same arguments (``--threads`` may differ);
+``--score-test`` scores a run's last saved network on **held-out** images instead: the test
+split's crops (``visib_fract >= 0.1``, at most ``--score-items`` drawn with seed 0, as
+``eval-features --max-items`` draws them), written to ``<out>/<name>/score_test.json``: what the
+fit generalises to, beside what it fits. Per object it gives the fit's pixel-weighted L1 and
+eval-features' instance-weighted one (each crop's mean over its pixels, then the mean over
+crops). The fit's target is the ground-truth pose as it is, also for the symmetric objects, so
+on held-out images their L1 includes the symmetry's ambiguity; compare the asymmetric ones.
 ``--table`` prints every run of ``--out`` as a markdown table: mean L1 over objects, per
 frequency, and per object. Nine objects against one at equal ``--per-object`` (``--objs 2``),
 at several set sizes, widths and ``--mode``: the size at which the nine-object fit stops short
@@ -52,6 +60,7 @@ from mrpe_dr.model.losses import feature_losses, per_frequency_l1  # noqa: E402
 from mrpe_dr.render import FeatureRenderer  # noqa: E402
 from mrpe_dr.runs import cpu_name  # noqa: E402
 from mrpe_dr.data.meshes import load_meshes  # noqa: E402
+from mrpe_dr.eval.data import sampled_crops  # noqa: E402
 from mrpe_dr.train import OptimConfig, lr_factor  # noqa: E402
 from mrpe_dr.train.schedule import OCCLUSION_SEED_STRIDE  # noqa: E402
 from mrpe_dr.train.log import advance_bar, progress_bar  # noqa: E402
@@ -107,8 +116,18 @@ class FixedSet:
         return self._load(self.ds_aug, [self.idx[i] for i in rows], epoch=step)
 
 
-def evaluate(net, data: dict, obj_ids: list[int]) -> dict:
-    """Per object: PE L1 per frequency (and of predicting 0) on ``data`` (a FixedSet.fixed)."""
+def instance_l1(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor, n_freqs: int) -> torch.Tensor:
+    """Masked L1 per crop and PE frequency, as eval-features averages it: (B,C,H,W), (B,C,H,W),
+    (B,1,H,W) -> (B, n_freqs), each crop's mean over its own pixels (0 for a crop without one)."""
+    B, C = pred.shape[:2]
+    m = mask.to(pred.dtype)
+    d = (m * (pred - target).abs()).sum(dim=(2, 3)).view(B, n_freqs, -1).sum(dim=2)
+    return d / (m.sum(dim=(1, 2, 3))[:, None] * (C // n_freqs)).clamp_min(1.0)
+
+
+def evaluate(net, data: dict, obj_ids: list[int], per_instance: bool = False) -> dict:
+    """Per object: PE L1 per frequency (and of predicting 0) on ``data`` (a FixedSet.fixed);
+    with ``per_instance`` also eval-features' instance-weighted mean (``pe_l1_inst``)."""
     net.eval()
     per = {}
     with torch.no_grad():
@@ -124,6 +143,10 @@ def evaluate(net, data: dict, obj_ids: list[int]) -> dict:
         per[str(o)] = {"pe_l1": [round(float(x), 4) for x in per_frequency_l1(G[r], gt[r], m, N_FREQS)],
                        "pe_l1_zero": [round(float(x), 4) for x in
                                       per_frequency_l1(torch.zeros_like(gt[r]), gt[r], m, N_FREQS)]}
+        if per_instance:
+            per[str(o)]["n"] = int(r.sum())
+            per[str(o)]["pe_l1_inst"] = [round(float(x), 4) for x in
+                                         instance_l1(G[r], gt[r], m, N_FREQS).mean(0)]
     mean = np.mean([p["pe_l1"] for p in per.values()], axis=0)
     return {"per_object": per, "pe_l1": [round(float(x), 4) for x in mean],
             "l1": round(float(mean.mean()), 4)}
@@ -161,13 +184,50 @@ def load_state(path: Path, a) -> dict | None:
     return st
 
 
+def object_ids(root, objs: str) -> list[int]:
+    """``--objs`` as a list (default: every object of the dataset's models_info)."""
+    return ([int(x) for x in objs.split(",")] if objs
+            else sorted(bop.load_models_info(bop.models_info_path(root))))
+
+
+def build_net(obj_ids: list[int], mode: str, width: float) -> FeatureExtractor:
+    """The CPU default extractor for ``obj_ids`` with ``--mode`` and ``--width``."""
+    return FeatureExtractor(ExtractorConfig(n_objects=len(obj_ids), n_freqs=N_FREQS, per_object=mode,
+                                            **scale_widths(width)))
+
+
+def score_test(a) -> int:
+    """``--score-test``: run ``a.name``'s last saved network on the test split's crops; writes
+    ``score_test.json`` (the step, the crops per object, the per-object L1s and their means)."""
+    path = Path(a.out) / a.name / STATE_FILE
+    if not path.exists():
+        raise SystemExit(f"fit-test: {path} does not exist: run --name {a.name} first")
+    st = torch.load(path, weights_only=False)
+    ra = st["args"]
+    obj_ids = object_ids(ra["dataset"], ra["objs"])
+    net = build_net(obj_ids, ra["mode"], ra["width"])
+    net.load_state_dict(st["net"])
+    if a.threads:
+        torch.set_num_threads(a.threads)
+    ds, idx = sampled_crops(ra["dataset"], "test", obj_ids, 128, 0.1, max_items=a.score_items)
+    data = FixedSet(ds, None, idx, FeatureRenderer(load_meshes(ra["dataset"], obj_ids)), aug=False).fixed
+    r = evaluate(net, data, obj_ids, per_instance=True)
+    r["pe_l1_inst"] = [round(float(x), 4) for x in
+                       np.mean([p["pe_l1_inst"] for p in r["per_object"].values()], axis=0)]
+    res = {"name": a.name, "step": st["step"], "split": "test", "items": len(idx), **r}
+    atomic_write_text(path.parent / "score_test.json", json.dumps(res, indent=1))
+    print(f"{a.name} at step {st['step']}, {len(idx)} test crops: L1 {r['l1']:.4f} per freq "
+          + " / ".join(f"{x:.3f}" for x in r["pe_l1"]) + "; per crop "
+          + " / ".join(f"{x:.3f}" for x in r["pe_l1_inst"]) + f" -> {path.parent / 'score_test.json'}")
+    return 0
+
+
 def run(a) -> int:
     if a.threads:
         torch.set_num_threads(a.threads)
     torch.manual_seed(a.seed)
     root = a.dataset
-    obj_ids = ([int(x) for x in a.objs.split(",")] if a.objs
-               else sorted(bop.load_models_info(bop.models_info_path(root))))
+    obj_ids = object_ids(root, a.objs)
     renderer = FeatureRenderer(load_meshes(root, obj_ids))
     ds = QueryCropDataset(root, "train_pbr", obj_ids, min_visib_fract=0.2, train=False)
     ds_aug = QueryCropDataset(root, "train_pbr", obj_ids, min_visib_fract=0.2, train=True, seed=a.seed)
@@ -180,9 +240,7 @@ def run(a) -> int:
                for i in [k for k, g in enumerate(idx) if int(ds.items[g]["obj_id"]) == o][:EVAL_PER_OBJECT]]
     ev = data.fixed if data.fixed is not None else data._load(ds, idx, 0)
     ev = {k: v[torch.as_tensor(ev_rows)] for k, v in ev.items()}
-    cfg = ExtractorConfig(n_objects=len(obj_ids), n_freqs=N_FREQS, per_object=a.mode,
-                          **scale_widths(a.width))
-    net = FeatureExtractor(cfg)
+    net = build_net(obj_ids, a.mode, a.width)
     n_params = sum(p.numel() for p in net.parameters())
     opt = torch.optim.AdamW(net.parameters(), lr=a.lr, weight_decay=1e-4)
     ocfg = OptimConfig(lr=a.lr, steps=a.steps, warmup_steps=50)
@@ -298,13 +356,17 @@ def main(argv=None) -> int:
                         "without waiting on each other's OpenMP barriers")
     p.add_argument("--out", default="runs/fit")
     p.add_argument("--table", action="store_true", help="print the table of the runs in --out")
+    p.add_argument("--score-test", action="store_true",
+                   help="score run --name's last saved network on the test split's crops")
+    p.add_argument("--score-items", type=int, default=100,
+                   help="at most this many test crops, drawn with seed 0 (0: all)")
     a = p.parse_args(argv)
     if a.table:
         print(table(Path(a.out)))
         return 0
     if not a.name:
         p.error("--name is required (or --table)")
-    return run(a)
+    return score_test(a) if a.score_test else run(a)
 
 
 if __name__ == "__main__":

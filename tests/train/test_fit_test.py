@@ -122,3 +122,39 @@ def test_state_saved_before_occlusion_existed_resumes(tiny_ds, tmp_path):
     assert ft.main(_argv(root, out, "old")) == 0
     with pytest.raises(SystemExit, match="--occlusion False, not True"):
         ft.main(_argv(root, out, "old") + ["--occlusion"])
+
+
+def test_instance_l1_hand_worked():
+    """Two crops, one frequency of 2 channels: crop 0 has one pixel off by 1 in both channels,
+    crop 1 three pixels exactly right. Per crop: 1 and 0; eval-features' mean over crops 0.5,
+    where the pixel-weighted L1 of the fit is 1 / 4."""
+    pred, target = torch.zeros(2, 2, 2, 2), torch.zeros(2, 2, 2, 2)
+    mask = torch.zeros(2, 1, 2, 2)
+    mask[0, 0, 0, 0] = 1
+    pred[0, :, 0, 0] = 1.0
+    mask[1, 0, 0, :] = 1
+    mask[1, 0, 1, 0] = 1
+    pred[1, :, 1, 1] = 5.0  # off, but outside crop 1's mask
+    per = ft.instance_l1(pred, target, mask, 1)
+    assert per.shape == (2, 1) and torch.allclose(per, torch.tensor([[1.0], [0.0]]))
+    assert float(ft.per_frequency_l1(pred, target, mask, 1)) == pytest.approx(0.25)
+
+
+def test_score_test_on_held_out_crops(tiny_ds, tmp_path, capsys):
+    """--score-test scores the run's saved network on the test split: every test crop with
+    visib >= 0.1, per object the fit's and eval-features' L1, the step it was saved at."""
+    from mrpe_dr.eval.data import sampled_crops
+
+    root, out = tiny_ds["root"], tmp_path / "fit"
+    with pytest.raises(SystemExit, match="run --name run first"):
+        ft.main(["--name", "run", "--out", str(out), "--score-test"])
+    assert ft.main(_argv(root, out, "run")) == 0
+    assert ft.main(["--name", "run", "--out", str(out), "--score-test", "--score-items", "0"]) == 0
+    res = json.loads((out / "run" / "score_test.json").read_text())
+    ds, idx = sampled_crops(root, "test", [1, 2], 128, 0.1)
+    n = {str(o): sum(1 for i in idx if ds.items[i]["obj_id"] == o) for o in (1, 2)}
+    assert res["step"] == 6 and res["items"] == len(idx)
+    assert {o: v["n"] for o, v in res["per_object"].items()} == n
+    for v in res["per_object"].values():
+        assert len(v["pe_l1_inst"]) == 5 and all(0 <= x <= 1.5 for x in v["pe_l1_inst"] + v["pe_l1"])
+    assert "test crops" in capsys.readouterr().out
