@@ -62,7 +62,8 @@ from mrpe_dr.runs import cpu_name  # noqa: E402
 from mrpe_dr.data.meshes import load_meshes  # noqa: E402
 from mrpe_dr.eval.data import sampled_crops  # noqa: E402
 from mrpe_dr.train import OptimConfig, lr_factor  # noqa: E402
-from mrpe_dr.train.schedule import OCCLUSION_SEED_STRIDE  # noqa: E402
+from mrpe_dr.train.config import AugConfig  # noqa: E402
+from mrpe_dr.train.schedule import occlusion_generator  # noqa: E402
 from mrpe_dr.train.log import advance_bar, progress_bar  # noqa: E402
 
 N_FREQS = 5
@@ -281,8 +282,8 @@ def run(a) -> int:
                 g["lr"] = a.lr * f
             image, modal = b["image"], b["modal"]
             if a.occlusion:  # as the trainer does it (one rank): another crop over half the queries
-                g = torch.Generator().manual_seed(a.seed * OCCLUSION_SEED_STRIDE + step)
-                image, modal, _ = occlusion_paste(image, b["mask_in"], modal, g, prob=0.5)
+                image, modal, _ = occlusion_paste(image, b["mask_in"], modal, occlusion_generator(a.seed, step),
+                                                  prob=AugConfig().occlusion_prob)
             o = net(image, b["obj_index"])
             G_gt = positional_encoding_image(b["coords"], b["mask"], N_FREQS)
             L_G, L_E, L_M = feature_losses(o["G"], o["E"], o["mask_visib"], o["mask"], G_gt, modal, b["mask"])

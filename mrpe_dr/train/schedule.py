@@ -11,7 +11,8 @@ import torch
 
 from .config import OptimConfig
 
-__all__ = ["EPOCH_SEED_STRIDE", "OCCLUSION_SEED_STRIDE", "StepSampler", "lr_factor", "lr_lambda"]
+__all__ = ["EPOCH_SEED_STRIDE", "OCCLUSION_SEED_STRIDE", "StepSampler", "lr_factor", "lr_lambda",
+           "occlusion_generator"]
 
 
 EPOCH_SEED_STRIDE = 100003
@@ -19,6 +20,11 @@ EPOCH_SEED_STRIDE = 100003
 OCCLUSION_SEED_STRIDE = 1000003
 """The occlusion paste of step ``s`` on rank ``r`` of ``world`` is seeded by
 ``seed * OCCLUSION_SEED_STRIDE + s * world + r``."""
+
+
+def occlusion_generator(seed: int, step: int, world: int = 1, rank: int = 0) -> torch.Generator:
+    """The generator of the occlusion paste of ``step`` on ``rank`` of ``world``."""
+    return torch.Generator().manual_seed(seed * OCCLUSION_SEED_STRIDE + step * world + rank)
 
 
 class StepSampler(torch.utils.data.Sampler):

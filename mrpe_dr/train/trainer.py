@@ -32,7 +32,7 @@ from ..model.extractor import FEATURE_SIZE
 from ..model.losses import MRPELoss
 from .config import RESUMABLE_KEYS, TrainConfig
 from .log import advance_bar, append_jsonl, last_logged_step, plot_log, progress_bar, truncate_log
-from .schedule import OCCLUSION_SEED_STRIDE, StepSampler, lr_factor, lr_lambda
+from .schedule import StepSampler, lr_factor, lr_lambda, occlusion_generator
 
 __all__ = ["Trainer", "freeze_batchnorm", "set_adamw_fused", "sigterm_as_interrupt"]
 
@@ -321,7 +321,7 @@ class Trainer:
         modal = b["mask_visib"] * gt["mask"]
         image = b["image"]
         if cfg.aug.occlusion:
-            g = torch.Generator().manual_seed(cfg.seed * OCCLUSION_SEED_STRIDE + self.step * self.world + self.rank)
+            g = occlusion_generator(cfg.seed, self.step, self.world, self.rank)
             image, modal, _ = occlusion_paste(image.cpu(), b["mask_visib_in"].cpu(), modal.cpu(), g,
                                               prob=cfg.aug.occlusion_prob)
             image, modal = image.to(dev), modal.to(dev)
