@@ -56,7 +56,7 @@ from mrpe_dr.data.dataset import QueryCropDataset, collate  # noqa: E402
 from mrpe_dr.fsio import atomic_open, atomic_write_text  # noqa: E402
 from mrpe_dr.geometry.encoding import positional_encoding_image  # noqa: E402
 from mrpe_dr.model.extractor import ExtractorConfig, FeatureExtractor  # noqa: E402
-from mrpe_dr.model.losses import feature_losses, per_frequency_l1  # noqa: E402
+from mrpe_dr.model.losses import feature_losses, instance_frequency_l1, per_frequency_l1  # noqa: E402
 from mrpe_dr.render import FeatureRenderer  # noqa: E402
 from mrpe_dr.runs import cpu_name  # noqa: E402
 from mrpe_dr.data.meshes import load_meshes  # noqa: E402
@@ -117,15 +117,6 @@ class FixedSet:
         return self._load(self.ds_aug, [self.idx[i] for i in rows], epoch=step)
 
 
-def instance_l1(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor, n_freqs: int) -> torch.Tensor:
-    """Masked L1 per crop and PE frequency, as eval-features averages it: (B,C,H,W), (B,C,H,W),
-    (B,1,H,W) -> (B, n_freqs), each crop's mean over its own pixels (0 for a crop without one)."""
-    B, C = pred.shape[:2]
-    m = mask.to(pred.dtype)
-    d = (m * (pred - target).abs()).sum(dim=(2, 3)).view(B, n_freqs, -1).sum(dim=2)
-    return d / (m.sum(dim=(1, 2, 3))[:, None] * (C // n_freqs)).clamp_min(1.0)
-
-
 def evaluate(net, data: dict, obj_ids: list[int], per_instance: bool = False) -> dict:
     """Per object: PE L1 per frequency (and of predicting 0) on ``data`` (a FixedSet.fixed);
     with ``per_instance`` also eval-features' instance-weighted mean (``pe_l1_inst``)."""
@@ -147,7 +138,7 @@ def evaluate(net, data: dict, obj_ids: list[int], per_instance: bool = False) ->
         if per_instance:
             per[str(o)]["n"] = int(r.sum())
             per[str(o)]["pe_l1_inst"] = [round(float(x), 4) for x in
-                                         instance_l1(G[r], gt[r], m, N_FREQS).mean(0)]
+                                         instance_frequency_l1(G[r], gt[r], m, N_FREQS).mean(0)]
     mean = np.mean([p["pe_l1"] for p in per.values()], axis=0)
     return {"per_object": per, "pe_l1": [round(float(x), 4) for x in mean],
             "l1": round(float(mean.mean()), 4)}

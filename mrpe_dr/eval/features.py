@@ -181,6 +181,7 @@ def _batch_features(su: _Setup, b: dict, activity, min_amplitude: float) -> dict
     decoded coordinates and their per-pixel errors (metres), mask IoUs and the true feature."""
     from ..geometry.camera import object_ray_directions
     from ..model.features import decode_geometry, encode_geometry, needs_rays
+    from ..model.losses import instance_frequency_l1
 
     ecfg, N = su.ecfg, su.ecfg.n_freqs
     gt = su.renderer.render(b["obj_id"], b["R"], b["t"], b["K"], FEATURE_SIZE, FEATURE_SIZE)
@@ -210,7 +211,10 @@ def _batch_features(su: _Setup, b: dict, activity, min_amplitude: float) -> dict
     if su.is_pe:
         rays = object_ray_directions(b["R"], b["K"], FEATURE_SIZE, FEATURE_SIZE) if needs_rays(ecfg.feature) else None
         G_gt = encode_geometry(gt["coords"], gt["mask"], ecfg.feature, N, rays)
-    return {"gt": gt, "modal": modal, "G": G, "G_gt": G_gt, "pred_n": pred_n, "err": err,
+        mk = (modal > 0.5).to(G.dtype)  # the visible pixels each instance is scored on
+        extra_pe = {"pe_l1": instance_frequency_l1(G, G_gt, mk, N),
+                    "pe_l1_zero": instance_frequency_l1(torch.zeros_like(G_gt), G_gt, mk, N)}
+    return {**(extra_pe if su.is_pe else {}), "gt": gt, "modal": modal, "G": G, "G_gt": G_gt, "pred_n": pred_n, "err": err,
             "extra": extra, "diam": torch.tensor([su.infos[int(o)]["diameter"] / 1000.0 for o in b["obj_id"]]),
             "iou_v": mask_iou(ext["mask_visib"], modal), "iou_a": mask_iou(ext["mask"], gt["mask"])}
 
@@ -233,10 +237,8 @@ def _record_instance(r: dict, f: dict, k: int, mk: torch.Tensor, su: _Setup) -> 
     if su.is_rgb:
         r.setdefault("rgb_l1", []).append(float((G[k] - G_gt[k]).abs()[:, mk].mean()))
     if su.is_pe:
-        l1 = (G[k] - G_gt[k]).abs()[:, mk].mean(1).view(N, -1).mean(1)
-        l0 = G_gt[k].abs()[:, mk].mean(1).view(N, -1).mean(1)
-        r.setdefault("pe_l1", []).append(l1.tolist())
-        r.setdefault("pe_l1_zero", []).append(l0.tolist())
+        r.setdefault("pe_l1", []).append(f["pe_l1"][k].tolist())
+        r.setdefault("pe_l1_zero", []).append(f["pe_l1_zero"][k].tolist())
 
 
 def _picture_row(image: torch.Tensor, f: dict, k: int, mk: torch.Tensor, o: int, err_mm: float,

@@ -139,6 +139,22 @@ def per_frequency_l1(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tenso
     return d / (m.sum() * (C // n_freqs)).clamp_min(1.0)
 
 
+def instance_frequency_l1(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor,
+                          n_freqs: int) -> torch.Tensor:
+    """Masked L1 per crop and PE frequency: (B,C,H,W), (B,C,H,W), (B,1,H,W) -> (B, n_freqs).
+
+    Entry (b, k) is crop b's mean over its own masked pixels and the C/N channels of 2^k (0 for a
+    crop without a masked pixel): what eval-features averages over an object's crops (an
+    instance-weighted mean), where :func:`per_frequency_l1` weighs every pixel of the batch alike.
+    """
+    B, C = pred.shape[:2]
+    if C % n_freqs:
+        raise ValueError(f"instance_frequency_l1: {C} channels are not {n_freqs} frequencies")
+    m = mask.to(pred.dtype)
+    d = (m * (pred - target).abs()).sum(dim=(2, 3)).view(B, n_freqs, -1).sum(dim=2)
+    return d / (m.sum(dim=(1, 2, 3))[:, None] * (C // n_freqs)).clamp_min(1.0)
+
+
 def feature_losses(G: torch.Tensor, E: torch.Tensor, mask_visib: torch.Tensor, mask: torch.Tensor,
                    G_gt: torch.Tensor, mask_visib_gt: torch.Tensor, mask_gt: torch.Tensor,
                    G_weight: torch.Tensor | None = None):

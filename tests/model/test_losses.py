@@ -174,6 +174,46 @@ def test_loss_config_refuses_bad_frequency_weights():
         LossConfig(pe_freq_weights=(0.0, 0.0)).validate()
 
 
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_instance_frequency_l1_hand_worked(dtype):
+    """Two crops, one frequency of 2 channels: crop 0 has one pixel off by 1 in both channels,
+    crop 1 three pixels exactly right (and one off by 5 outside its mask). Per crop: 1 and 0, so
+    the instance-weighted mean is 0.5, where the pixel-weighted :func:`per_frequency_l1` is 1/4."""
+    from mrpe_dr.model.losses import instance_frequency_l1, per_frequency_l1
+
+    pred, target = torch.zeros(2, 2, 2, 2, dtype=dtype), torch.zeros(2, 2, 2, 2, dtype=dtype)
+    mask = torch.zeros(2, 1, 2, 2, dtype=dtype)
+    mask[0, 0, 0, 0] = 1
+    pred[0, :, 0, 0] = 1.0
+    mask[1, 0, 0, :] = 1
+    mask[1, 0, 1, 0] = 1
+    pred[1, :, 1, 1] = 5.0
+    per = instance_frequency_l1(pred, target, mask, 1)
+    assert per.shape == (2, 1) and per.dtype == dtype
+    assert torch.allclose(per, torch.tensor([[1.0], [0.0]], dtype=dtype))
+    assert float(per_frequency_l1(pred, target, mask, 1)) == pytest.approx(0.25)
+
+
+def test_instance_frequency_l1_is_the_per_crop_loop():
+    """Each row equals the per-crop computation eval-features did before (the mean over the
+    crop's masked pixels, per channel, then over the channels of each frequency); an empty crop
+    gives 0; a channel count that is not a multiple of the frequencies is refused."""
+    from mrpe_dr.model.losses import instance_frequency_l1
+
+    torch.manual_seed(0)
+    pred, gt = torch.rand(3, 12, 5, 5), torch.rand(3, 12, 5, 5)
+    mask = (torch.rand(3, 1, 5, 5) > 0.4).float()
+    mask[2] = 0.0
+    per = instance_frequency_l1(pred, gt, mask, 2)
+    for k in range(2):
+        mk = mask[k, 0] > 0.5
+        loop = (pred[k] - gt[k]).abs()[:, mk].mean(1).view(2, -1).mean(1)
+        assert torch.allclose(per[k], loop, atol=1e-6)
+    assert torch.equal(per[2], torch.zeros(2))
+    with pytest.raises(ValueError, match="13 channels are not 2 frequencies"):
+        instance_frequency_l1(torch.zeros(1, 13, 2, 2), torch.zeros(1, 13, 2, 2), torch.ones(1, 1, 2, 2), 2)
+
+
 def test_per_frequency_l1_means_to_the_unweighted_masked_l1():
     from mrpe_dr.model.losses import masked_l1, per_frequency_l1
 

@@ -124,22 +124,6 @@ def test_state_saved_before_occlusion_existed_resumes(tiny_ds, tmp_path):
         ft.main(_argv(root, out, "old") + ["--occlusion"])
 
 
-def test_instance_l1_hand_worked():
-    """Two crops, one frequency of 2 channels: crop 0 has one pixel off by 1 in both channels,
-    crop 1 three pixels exactly right. Per crop: 1 and 0; eval-features' mean over crops 0.5,
-    where the pixel-weighted L1 of the fit is 1 / 4."""
-    pred, target = torch.zeros(2, 2, 2, 2), torch.zeros(2, 2, 2, 2)
-    mask = torch.zeros(2, 1, 2, 2)
-    mask[0, 0, 0, 0] = 1
-    pred[0, :, 0, 0] = 1.0
-    mask[1, 0, 0, :] = 1
-    mask[1, 0, 1, 0] = 1
-    pred[1, :, 1, 1] = 5.0  # off, but outside crop 1's mask
-    per = ft.instance_l1(pred, target, mask, 1)
-    assert per.shape == (2, 1) and torch.allclose(per, torch.tensor([[1.0], [0.0]]))
-    assert float(ft.per_frequency_l1(pred, target, mask, 1)) == pytest.approx(0.25)
-
-
 def test_score_test_on_held_out_crops(tiny_ds, tmp_path, capsys):
     """--score-test scores the run's saved network on the test split: every test crop with
     visib >= 0.1, per object the fit's and eval-features' L1, the step it was saved at."""
