@@ -204,7 +204,7 @@ def _batch_features(su: _Setup, b: dict, activity, min_amplitude: float) -> dict
             extra[k] = errors(decode_geometry(G[:, :6 * k], "pe", k))
         extra[N] = err
         extra["gated"] = errors(decode_geometry(G, "pe", N, min_amplitude))
-    G_gt = None
+    G_gt, pe = None, {}
     if su.is_rgb:
         G_gt = encode_geometry(gt["coords"], gt["mask"], "rgb", N,
                                color=su.colors.add_to(gt, b["obj_id"])["color"])
@@ -212,9 +212,9 @@ def _batch_features(su: _Setup, b: dict, activity, min_amplitude: float) -> dict
         rays = object_ray_directions(b["R"], b["K"], FEATURE_SIZE, FEATURE_SIZE) if needs_rays(ecfg.feature) else None
         G_gt = encode_geometry(gt["coords"], gt["mask"], ecfg.feature, N, rays)
         mk = (modal > 0.5).to(G.dtype)  # the visible pixels each instance is scored on
-        extra_pe = {"pe_l1": instance_frequency_l1(G, G_gt, mk, N),
-                    "pe_l1_zero": instance_frequency_l1(torch.zeros_like(G_gt), G_gt, mk, N)}
-    return {**(extra_pe if su.is_pe else {}), "gt": gt, "modal": modal, "G": G, "G_gt": G_gt, "pred_n": pred_n, "err": err,
+        pe = {"pe_l1": instance_frequency_l1(G, G_gt, mk, N),
+              "pe_l1_zero": instance_frequency_l1(torch.zeros_like(G_gt), G_gt, mk, N)}
+    return {**pe, "gt": gt, "modal": modal, "G": G, "G_gt": G_gt, "pred_n": pred_n, "err": err,
             "extra": extra, "diam": torch.tensor([su.infos[int(o)]["diameter"] / 1000.0 for o in b["obj_id"]]),
             "iou_v": mask_iou(ext["mask_visib"], modal), "iou_a": mask_iou(ext["mask"], gt["mask"])}
 
