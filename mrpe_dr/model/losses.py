@@ -123,6 +123,18 @@ def pe_channel_weights(freq_weights: torch.Tensor, dim: int = 3) -> torch.Tensor
     return freq_weights.repeat_interleave(2 * dim)
 
 
+def _frequency_abs_sums(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor, n_freqs: int,
+                        who: str) -> tuple[torch.Tensor, torch.Tensor]:
+    """Masked absolute errors summed per crop and PE frequency (B, n_freqs), and per crop the
+    number of masked pixel-channels of one frequency (B,): the two halves of every PE L1 here."""
+    B, C = pred.shape[:2]
+    if C % n_freqs:
+        raise ValueError(f"{who}: {C} channels are not {n_freqs} frequencies")
+    m = mask.to(pred.dtype)
+    d = (m * (pred - target).abs()).sum(dim=(2, 3)).view(B, n_freqs, -1).sum(dim=2)
+    return d, m.sum(dim=(1, 2, 3)) * (C // n_freqs)
+
+
 def per_frequency_l1(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor,
                      n_freqs: int) -> torch.Tensor:
     """Unweighted masked L1 per PE frequency: (B,C,H,W), (B,C,H,W), (B,1,H,W) -> (n_freqs,).
@@ -131,12 +143,8 @@ def per_frequency_l1(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tenso
     :func:`mrpe_dr.geometry.positional_encoding`); entry k is :func:`masked_l1` over the channels
     of 2^k, so the mean of the entries is the unweighted L_G whatever ``pe_freq_weights`` says.
     """
-    B, C = pred.shape[:2]
-    if C % n_freqs:
-        raise ValueError(f"per_frequency_l1: {C} channels are not {n_freqs} frequencies")
-    m = mask.to(pred.dtype)
-    d = (m * (pred - target).abs()).sum(dim=(0, 2, 3)).view(n_freqs, -1).sum(dim=1)
-    return d / (m.sum() * (C // n_freqs)).clamp_min(1.0)
+    d, n = _frequency_abs_sums(pred, target, mask, n_freqs, "per_frequency_l1")
+    return d.sum(dim=0) / n.sum().clamp_min(1.0)
 
 
 def instance_frequency_l1(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor,
@@ -147,12 +155,8 @@ def instance_frequency_l1(pred: torch.Tensor, target: torch.Tensor, mask: torch.
     crop without a masked pixel): what eval-features averages over an object's crops (an
     instance-weighted mean), where :func:`per_frequency_l1` weighs every pixel of the batch alike.
     """
-    B, C = pred.shape[:2]
-    if C % n_freqs:
-        raise ValueError(f"instance_frequency_l1: {C} channels are not {n_freqs} frequencies")
-    m = mask.to(pred.dtype)
-    d = (m * (pred - target).abs()).sum(dim=(2, 3)).view(B, n_freqs, -1).sum(dim=2)
-    return d / (m.sum(dim=(1, 2, 3))[:, None] * (C // n_freqs)).clamp_min(1.0)
+    d, n = _frequency_abs_sums(pred, target, mask, n_freqs, "instance_frequency_l1")
+    return d / n[:, None].clamp_min(1.0)
 
 
 def feature_losses(G: torch.Tensor, E: torch.Tensor, mask_visib: torch.Tensor, mask: torch.Tensor,
