@@ -84,6 +84,10 @@ class OptimConfig:
     """Final learning rate of the cosine, relative to lr."""
     grad_clip: float = 10.0
     """Clip the gradient norm to this (0: off)."""
+    grad_clip_per_part: bool = False
+    """Clip the extractor's and the pose heads' gradient norms to `grad_clip` each on its own
+    instead of together: on bench-lm the heads' norm is 3-4x the extractor's and, clipped
+    together, scales the extractor's gradient down every step. The log has both norms."""
     fused: bool = True
     """AdamW's fused kernel (torch's ``fused=True``: one vectorised pass per tensor instead of a
     dozen element-wise ops): the same update up to float rounding; on 2 CPU cores 11 instead of

@@ -6,7 +6,6 @@ the network, the loss and AdamW from a :class:`~mrpe_dr.train.config.TrainConfig
 from __future__ import annotations
 
 import contextlib
-import math
 import os
 import signal
 import sys
@@ -34,7 +33,7 @@ from .config import RESUMABLE_KEYS, TrainConfig
 from .log import advance_bar, append_jsonl, last_logged_step, plot_log, progress_bar, truncate_log
 from .schedule import StepSampler, lr_factor, lr_lambda, occlusion_generator
 
-__all__ = ["Trainer", "freeze_batchnorm", "set_adamw_fused", "sigterm_as_interrupt"]
+__all__ = ["Trainer", "clip_grad_norms", "freeze_batchnorm", "set_adamw_fused", "sigterm_as_interrupt"]
 
 
 def set_adamw_fused(opt: torch.optim.Optimizer, fused: bool) -> None:
@@ -55,6 +54,30 @@ def set_adamw_fused(opt: torch.optim.Optimizer, fused: bool) -> None:
                 if torch.is_tensor(st.get("step")):
                     st["step"] = st["step"].to(device=p.device, dtype=torch.float32)
     opt._step_supports_amp_scaling = ok  # as Adam.__init__ sets it for the chosen kernel
+
+
+def clip_grad_norms(groups: dict[str, list[torch.nn.Parameter]], max_norm: float,
+                    per_group: bool = False) -> dict[str, float]:
+    """Clip gradients by their L2 norm and return the norms before clipping.
+
+    ``per_group=False`` clips all groups together, as ``torch.nn.utils.clip_grad_norm_`` does on
+    their union: one factor ``min(1, max_norm / total)``. ``per_group=True`` clips each group on
+    its own, so a large gradient in one group (the pose heads') does not scale down another's
+    (the extractor's). ``max_norm <= 0``: measure only. Parameters without a gradient count 0.
+
+    Returns ``{"total": ..., name: ...}``: the norm of all gradients and of each group's.
+    """
+    norms = {k: torch.nn.utils.get_total_norm([p.grad for p in ps if p.grad is not None])
+             for k, ps in groups.items()}
+    total = torch.linalg.vector_norm(torch.stack(list(norms.values())))
+    if max_norm > 0:
+        if per_group:
+            for k, ps in groups.items():
+                torch.nn.utils.clip_grads_with_norm_(ps, max_norm, norms[k])
+        else:
+            torch.nn.utils.clip_grads_with_norm_([p for ps in groups.values() for p in ps],
+                                                 max_norm, total)
+    return {"total": float(total), **{k: float(v) for k, v in norms.items()}}
 
 
 @contextmanager
@@ -215,6 +238,9 @@ class Trainer:
         self.opt = torch.optim.AdamW(self.model.parameters(), lr=cfg.optim.lr,
                                      weight_decay=cfg.optim.weight_decay)
         set_adamw_fused(self.opt, cfg.optim.fused)
+        ext = {id(p) for p in self.model.extractor.parameters()}
+        self.param_parts = {"extractor": list(self.model.extractor.parameters()),
+                            "heads": [p for p in self.model.parameters() if id(p) not in ext]}
         self.sched = torch.optim.lr_scheduler.LambdaLR(self.opt, lr_lambda(cfg.optim))
         self.step = 0
         self.train_time = 0.0  # summed step wall time (s), kept in the checkpoint
@@ -346,12 +372,12 @@ class Trainer:
                     if p.grad is not None:
                         dist.all_reduce(p.grad)
                         p.grad /= self.world
-            # the norm before clipping (inf: measure only); a dead or exploding part shows here
-            grad_norm = torch.nn.utils.clip_grad_norm_(
-                self.model.parameters(), cfg.optim.grad_clip if cfg.optim.grad_clip > 0 else math.inf)
+            # the norms before clipping; a dead or exploding part shows here
+            norms = clip_grad_norms(self.param_parts, cfg.optim.grad_clip, cfg.optim.grad_clip_per_part)
             self.opt.step()
             self.sched.step()
-        parts["grad_norm"] = float(grad_norm)
+        parts.update(grad_norm=norms["total"], grad_norm_extractor=norms["extractor"],
+                     grad_norm_heads=norms["heads"])
         parts.update(self.frequency_parts(ext if warm else out, target))
         return parts
 

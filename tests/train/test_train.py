@@ -1,5 +1,6 @@
 """The training program: the whole chain learns (overfit), exact resume, 2-process DDP."""
 
+import math
 import os
 import socket
 import subprocess
@@ -184,6 +185,10 @@ def test_log_has_grad_norm_and_unweighted_frequency_losses(tiny_ds, tiny_refs, t
     rows = [json.loads(line) for line in (tmp_path / "run" / "log.jsonl").read_text().splitlines()]
     for r in rows:
         assert r["grad_norm"] > 0 and all(f"L_G_f{k}" in r and f"L_E_f{k}" in r for k in range(3))
+        # the total is the norm of the extractor's and the heads' norms
+        assert r["grad_norm_extractor"] > 0 and r["grad_norm_heads"] > 0
+        assert abs(r["grad_norm"] - math.hypot(r["grad_norm_extractor"], r["grad_norm_heads"])) \
+            < 1e-4 * r["grad_norm"]
         # the logged L_G is weighted (2^0 alone), the frequency columns are not
         assert abs(r["L_G"] - r["L_G_f0"]) < 1e-4
         assert r["L_G_f2"] > 0
@@ -219,3 +224,44 @@ def test_heads_detach_features_keeps_pose_losses_off_the_extractor(tiny_ds, tiny
     pose.backward()
     assert all(p.grad is None for p in tr.model.extractor.parameters())
     assert any(p.grad is not None for p in tr.model.multi_head.parameters())
+
+
+def _grads(*values):
+    ps = [torch.nn.Parameter(torch.zeros(len(v), dtype=torch.float64)) for v in values]
+    for p, v in zip(ps, values):
+        p.grad = torch.tensor(v, dtype=torch.float64)
+    return ps
+
+
+@pytest.mark.parametrize("per_group", [False, True])
+def test_clip_grad_norms_by_hand(per_group):
+    from mrpe_dr.train.trainer import clip_grad_norms
+
+    # group a: (3, 4), norm 5; group b: (0, 12), norm 12; together 13
+    a, b = _grads([3.0, 4.0]), _grads([0.0, 12.0])
+    n = clip_grad_norms({"a": a, "b": b}, 6.5, per_group=per_group)
+    assert n == pytest.approx({"total": 13.0, "a": 5.0, "b": 12.0})
+    if per_group:  # a is under 6.5 and stays; b goes to norm 6.5
+        assert a[0].grad.tolist() == pytest.approx([3.0, 4.0])
+        assert b[0].grad.tolist() == pytest.approx([0.0, 6.5])
+    else:  # one factor 6.5 / 13 = 0.5 for both
+        assert a[0].grad.tolist() == pytest.approx([1.5, 2.0])
+        assert b[0].grad.tolist() == pytest.approx([0.0, 6.0])
+
+
+def test_clip_grad_norms_joint_equals_torch_and_measures_without_a_limit():
+    from mrpe_dr.train.trainer import clip_grad_norms
+
+    g = torch.Generator().manual_seed(0)
+    vals = [torch.randn(5, generator=g).tolist() for _ in range(4)]
+    ours, ref = _grads(*vals), _grads(*vals)
+    n = clip_grad_norms({"x": ours[:1], "y": ours[1:]}, 1.0)
+    assert n["total"] == pytest.approx(float(torch.nn.utils.clip_grad_norm_(ref, 1.0)))
+    for p, q in zip(ours, ref):
+        assert torch.allclose(p.grad, q.grad)
+    # a group without gradients counts 0; max_norm 0 changes nothing
+    free = [torch.nn.Parameter(torch.zeros(2))]
+    before = [p.grad.clone() for p in ours]
+    n = clip_grad_norms({"x": ours, "none": free}, 0.0)
+    assert n["none"] == 0.0 and n["total"] == pytest.approx(n["x"])
+    assert all(torch.equal(p.grad, q) for p, q in zip(ours, before))
