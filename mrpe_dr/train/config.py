@@ -86,8 +86,10 @@ class OptimConfig:
     """Clip the gradient norm to this (0: off)."""
     grad_clip_per_part: bool = False
     """Clip the extractor's and the pose heads' gradient norms to `grad_clip` each on its own
-    instead of together: on bench-lm the heads' norm is 3-4x the extractor's and, clipped
-    together, scales the extractor's gradient down every step. The log has both norms."""
+    instead of together. On bench-lm the heads' median norm is ~34 against the extractor's ~7:
+    clipped together, the heads set the extractor's factor from step to step (median 0.29).
+    With `model.heads_detach_features` the extractor then trains exactly as on the feature
+    losses alone (docs/results.md, fifteenth step). The log has both norms."""
     fused: bool = True
     """AdamW's fused kernel (torch's ``fused=True``: one vectorised pass per tensor instead of a
     dozen element-wise ops): the same update up to float rounding; on 2 CPU cores 11 instead of
