@@ -23,7 +23,10 @@ Outputs in ``out``:
   per object instance, per object id), ``boxes`` (``gt``, ``gt+jitter`` or
   ``detections:FILE``), ``method``, ``skipped`` (``{reason: count}``), ``stages`` (ADD(-S) recall
   at 0.1 d of the medoid pose P_m and after each single-reference iteration: ``medoid, iter_1,
-  ...``; for the PnP baseline ``pnp``; empty in results mode) and ``notes``.
+  ...``; for the PnP baseline ``pnp``; empty in results mode), ``pose_errors`` (where the poses
+  are wrong, :mod:`mrpe_dr.metrics.breakdown`: medians of the symmetry-aware rotation error,
+  the lateral offset and the depth ratio of the matched estimates, ``all``, ``per_object`` and
+  per stage) and ``notes``.
 * ``report.md``: the same as readable tables, which boxes were used, the skipped items, notes.
 * ``config.yaml``: the resolved config; ``run.json``: the identity of the run (the checkpoint's
   content hash, the digest of the dataset's annotations, the detections file's and the

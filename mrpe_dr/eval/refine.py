@@ -18,6 +18,12 @@ its ground-truth ``bbox_visib`` exactly like ``eval`` with ground-truth boxes, t
   in the camera's xy plane — and, after each iteration, the median of that error over the
   instances relative to the start: **1.0 = the head leaves the error as it was, 0 = it removes
   it**, above 1 = it makes it worse;
+* **feature or heads?**: the same stages with the extractor's outputs replaced by the ground
+  truth (``G`` encoded from the coordinates rendered at the true pose, ``E = 0``, the rendered
+  masks; ``--no-oracle`` skips it), and for both inputs the median rotation error of the best of
+  the M candidates and of the nearest of the M references themselves: a medoid that is as wrong
+  with the true feature as with the predicted one says the multi-reference head is the limit,
+  not the feature; candidates no nearer than the references say the head has learnt no rotation;
 * **units**: how many units of each pose head's two FC layers are positive for at least one
   input of the run (the multi-reference head over all query-reference pairs, the refinement head
   over every iteration of both parts): a ReLU unit that is positive for none gets no gradient and
@@ -37,22 +43,31 @@ from pathlib import Path
 
 import torch
 
-__all__ = ["PERTURBATIONS", "pose_errors", "perturb_pose", "evaluate_refinement", "run",
+from ..model.extractor import FEATURE_SIZE
+
+__all__ = ["PERTURBATIONS", "rotation_error_deg", "pose_errors", "perturb_pose", "ground_truth_outputs",
+           "evaluate_refinement", "run",
            "format_report", "main"]
 
 PERTURBATIONS = ("depth_far", "depth_near", "rotation", "lateral")
 """The known errors of the response part: depth * (1 + d), depth * (1 - d), a rotation, a shift."""
 
 
+def rotation_error_deg(R: torch.Tensor, R_gt: torch.Tensor) -> torch.Tensor:
+    """Geodesic angle (degrees) between rotations: R, R_gt (..., 3, 3) -> (...); ``atan2`` of
+    the sine and cosine of ``R_gt^T R``, accurate near 0 and 180 degrees, unlike ``acos``."""
+    D = R_gt.transpose(-1, -2) @ R
+    c = (D.diagonal(dim1=-2, dim2=-1).sum(-1) - 1.0) / 2.0
+    s = torch.stack((D[..., 2, 1] - D[..., 1, 2], D[..., 0, 2] - D[..., 2, 0],
+                     D[..., 1, 0] - D[..., 0, 1]), -1).norm(dim=-1) / 2.0
+    return torch.rad2deg(torch.atan2(s, c))
+
+
 def pose_errors(R: torch.Tensor, t: torch.Tensor, R_gt: torch.Tensor, t_gt: torch.Tensor) -> dict:
     """Per-instance errors of poses against the ground truth: R, R_gt (B,3,3), t, t_gt (B,3) m ->
     dict of (B,) tensors ``rot_deg`` (geodesic angle), ``lateral_mm`` (image-plane offset at the
     true depth, see the module docstring) and ``depth_rel`` (``|t_z / t_gt,z - 1|``)."""
-    D = R_gt.transpose(-1, -2) @ R
-    c = (D.diagonal(dim1=-2, dim2=-1).sum(-1) - 1.0) / 2.0  # cos of the angle
-    s = torch.stack((D[..., 2, 1] - D[..., 1, 2], D[..., 0, 2] - D[..., 2, 0],
-                     D[..., 1, 0] - D[..., 0, 1]), -1).norm(dim=-1) / 2.0  # its sine
-    rot = torch.rad2deg(torch.atan2(s, c))  # accurate near 0 and 180 degrees, unlike acos
+    rot = rotation_error_deg(R, R_gt)
     z, z_gt = t[..., 2], t_gt[..., 2]
     lat = (t[..., :2] / z[..., None] - t_gt[..., :2] / z_gt[..., None]).norm(dim=-1) * z_gt * 1000.0
     return {"rot_deg": rot, "lateral_mm": lat, "depth_rel": (z / z_gt - 1.0).abs()}
@@ -119,26 +134,63 @@ class _ActiveUnits:
                 for n, i in ((1, 2), (2, 4)) if i in self.seen}
 
 
+def ground_truth_outputs(net, b: dict, render_fn) -> dict:
+    """The extractor's outputs as the ground truth would have them, for ``MRPE.forward(ext=)``:
+    ``G`` encoded from the coordinates rendered at the true pose (``b['R'], b['t']`` with the
+    64x64 crop intrinsics ``b['K']``), ``E = 0`` (no error), ``mask`` the rendered amodal mask and
+    ``mask_visib`` its visible part (``b['mask_visib']``); each (B, C, 64, 64)."""
+    r = render_fn(b["obj_id"], b["R"].float(), b["t"].float(), b["K"].float(), FEATURE_SIZE,
+                  FEATURE_SIZE)
+    mask = r["mask"].float()
+    G = net.encode(r["coords"].float(), mask, b["R"].float(), b["K"].float(), r.get("color"))
+    return {"G": G, "E": torch.zeros_like(G), "mask": mask,
+            "mask_visib": b["mask_visib"].float() * mask}
+
+
+def _candidate_errors(out: dict, refs, b: dict) -> dict:
+    """Per instance (B,): rotation error (deg) of the medoid, of the best of the M candidates
+    and of the nearest of the M references."""
+    R_gt = b["R"].float()
+    R_ref = refs.R[b["obj_index"].to(refs.R.device)].to(R_gt)  # (B, M, 3, 3)
+    return {"medoid_deg": rotation_error_deg(out["R_m"].float(), R_gt),
+            "best_candidate_deg": rotation_error_deg(out["R_c"].float(), R_gt[:, None]).min(-1).values,
+            "nearest_reference_deg": rotation_error_deg(R_ref, R_gt[:, None]).min(-1).values}
+
+
+def _record_stages(stage_err: dict, out: dict, R_gt, t_gt) -> None:
+    stages = [("medoid", out["R_m"], out["t_m"])]
+    stages += [(f"iter_{k + 1}", R, t) for k, (R, t) in enumerate(out["refined"])]
+    for name, R, t in stages:
+        stage_err.setdefault(name, []).append(pose_errors(R.float(), t.float(), R_gt, t_gt))
+
+
 def evaluate_refinement(net, refs, batches, render_fn, iters: int = 3, depth: float = 0.03,
-                        rotation_deg: float = 5.0, lateral_mm: float = 5.0, seed: int = 0) -> dict:
-    """The stages, response and units parts of the report (module docstring) of the MRPE
-    ``net`` with references ``refs`` on ``batches`` (an iterable of collated
-    :class:`~mrpe_dr.data.dataset.QueryCropDataset` items: image, obj_index, obj_id, K, R, t)
-    with the feature renderer ``render_fn(obj_ids, R, t, K, h, w)``."""
+                        rotation_deg: float = 5.0, lateral_mm: float = 5.0, seed: int = 0,
+                        oracle: bool = True) -> dict:
+    """The stages, feature-or-heads, response and units parts of the report (module docstring)
+    of the MRPE ``net`` with references ``refs`` on ``batches`` (an iterable of collated
+    :class:`~mrpe_dr.data.dataset.QueryCropDataset` items: image, obj_index, obj_id, K, R, t,
+    mask_visib) with the feature renderer ``render_fn(obj_ids, R, t, K, h, w)``. ``oracle``:
+    also run the stages on the ground-truth feature (:func:`ground_truth_outputs`)."""
     net.eval()
     multi, single = _ActiveUnits(net.multi_head), _ActiveUnits(net.single_head)
     g = torch.Generator().manual_seed(seed)
     stage_err: dict[str, list[dict]] = {}
+    stage_err_gt: dict[str, list[dict]] = {}
+    cand: dict[str, list[dict]] = {"extractor": [], "ground_truth": []}
     resp_err: dict[str, list[list[dict]]] = {k: [] for k in PERTURBATIONS}
     n = 0
     with torch.no_grad():
         for b in batches:
             R_gt, t_gt = b["R"].float(), b["t"].float()
             out = net(b["image"], b["obj_index"], b["K"], refs, render_fn=render_fn, n_iters=iters)
-            stages = [("medoid", out["R_m"], out["t_m"])]
-            stages += [(f"iter_{k + 1}", R, t) for k, (R, t) in enumerate(out["refined"])]
-            for name, R, t in stages:
-                stage_err.setdefault(name, []).append(pose_errors(R.float(), t.float(), R_gt, t_gt))
+            _record_stages(stage_err, out, R_gt, t_gt)
+            cand["extractor"].append(_candidate_errors(out, refs, b))
+            if oracle:
+                out_gt = net(b["image"], b["obj_index"], b["K"], refs, render_fn=render_fn,
+                             n_iters=iters, ext=ground_truth_outputs(net, b, render_fn))
+                _record_stages(stage_err_gt, out_gt, R_gt, t_gt)
+                cand["ground_truth"].append(_candidate_errors(out_gt, refs, b))
             F_q = out["F_q"]  # the query feature of this forward: the extractor runs once
             for kind in PERTURBATIONS:
                 R0, t0 = perturb_pose(R_gt, t_gt, kind, depth, rotation_deg, lateral_mm, g)
@@ -154,6 +206,14 @@ def evaluate_refinement(net, refs, batches, render_fn, iters: int = 3, depth: fl
 
     keys = ("rot_deg", "lateral_mm", "depth_rel")
     stages = {name: {k: round(med(rows, k), 5) for k in keys} for name, rows in stage_err.items()}
+    stages_gt = {name: {k: round(med(rows, k), 5) for k in keys}
+                 for name, rows in stage_err_gt.items()}
+    heads = {}
+    for src, rows in cand.items():
+        if rows:
+            heads[src] = {k: round(med(rows, k), 4) for k in rows[0]}
+            heads[src]["medoid_within_15deg"] = round(float(
+                (torch.cat([r["medoid_deg"] for r in rows]) <= 15.0).double().mean()), 4)
     response = {}
     for kind in PERTURBATIONS:
         comp = _component(kind)
@@ -163,7 +223,8 @@ def evaluate_refinement(net, refs, batches, render_fn, iters: int = 3, depth: fl
         response[kind] = {"error": comp, "start": round(start, 5),
                           "after": [round(e, 5) for e in errs[1:]],
                           "remaining": [round(e / start, 4) if start > 0 else float("nan") for e in errs[1:]]}
-    return {"n": n, "iters": iters, "stages": stages, "response": response,
+    return {"n": n, "iters": iters, "stages": stages, "stages_ground_truth_feature": stages_gt,
+            "feature_or_heads": heads, "response": response,
             "perturbation": {"depth": depth, "rotation_deg": rotation_deg, "lateral_mm": lateral_mm},
             "units": {"multi_head": multi.report(), "single_head": single.report()}}
 
@@ -223,6 +284,22 @@ def format_report(rep: dict) -> str:
              "| stage | rotation (deg) | lateral (mm) | depth |z/z_gt - 1| |", "|---|---|---|---|"]
     for name, e in rep["stages"].items():
         lines.append(f"| {name} | {e['rot_deg']:.2f} | {e['lateral_mm']:.2f} | {e['depth_rel']:.4f} |")
+    if rep.get("stages_ground_truth_feature"):
+        lines += ["", "the same stages with the ground-truth feature in place of the extractor's:",
+                  "", "| stage | rotation (deg) | lateral (mm) | depth |z/z_gt - 1| |",
+                  "|---|---|---|---|"]
+        for name, e in rep["stages_ground_truth_feature"].items():
+            lines.append(f"| {name} | {e['rot_deg']:.2f} | {e['lateral_mm']:.2f} | "
+                         f"{e['depth_rel']:.4f} |")
+    if rep.get("feature_or_heads"):
+        lines += ["", "feature or heads? median rotation error (deg) of the multi-reference stage "
+                  "(a uniformly random rotation: ~132):", "",
+                  "| feature | medoid | best of the M candidates | nearest of the M references "
+                  "| medoid within 15 deg (%) |", "|---|---|---|---|---|"]
+        for src, e in rep["feature_or_heads"].items():
+            lines.append(f"| {src.replace('_', ' ')} | {e['medoid_deg']:.1f} | "
+                         f"{e['best_candidate_deg']:.1f} | {e['nearest_reference_deg']:.1f} | "
+                         f"{100 * e['medoid_within_15deg']:.1f} |")
     lines += ["", "response from the ground truth with one known error (median remaining share "
               "after each iteration; 1.0 = left as it was, 0 = removed):", "",
               "| start error | " + " | ".join(f"iter {k + 1}" for k in range(rep["iters"])) + " |",
@@ -257,6 +334,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--depth", type=float, default=0.03, help="relative depth error (default 0.03)")
     p.add_argument("--rotation-deg", type=float, default=5.0, help="rotation error (default 5)")
     p.add_argument("--lateral-mm", type=float, default=5.0, help="sideways error (default 5 mm)")
+    p.add_argument("--no-oracle", action="store_true",
+                   help="skip the stages on the ground-truth feature (feature or heads?)")
     p.add_argument("--batch", type=int, default=16)
     p.add_argument("--seed", type=int, default=0, help="seed of the rotation axes and shifts")
     p.add_argument("--out", default=None, help="output folder (default <checkpoint dir>/refine_<split>)")
@@ -270,7 +349,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         rep = run(a.checkpoint, a.dataset, a.split, a.scene_ids, a.refs, a.min_visib, a.max_items,
                   a.batch, a.all_objects, iters=a.iters, depth=a.depth, rotation_deg=a.rotation_deg,
-                  lateral_mm=a.lateral_mm, seed=a.seed)
+                  lateral_mm=a.lateral_mm, seed=a.seed, oracle=not a.no_oracle)
     except (CheckpointError, BopError, FileNotFoundError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

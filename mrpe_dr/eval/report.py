@@ -19,7 +19,7 @@ def _fmt(v, pct=True):
 
 
 def _write_report(path: Path, m: dict, cfg: EvalConfig, overlays: list[Path], skipped_detail):
-    L = (_header_lines(m, cfg) + _metric_lines(m) + _timing_lines(m)
+    L = (_header_lines(m, cfg) + _metric_lines(m) + _pose_error_lines(m) + _timing_lines(m)
          + _skipped_lines(m, skipped_detail) + _notes_lines(m, overlays))
     atomic_write_text(path, "\n".join(L) + "\n")
 
@@ -113,6 +113,39 @@ def _skipped_lines(m: dict, skipped_detail) -> list[str]:
             L.append(f"  - ... {len(skipped_detail) - 20} more")
     else:
         L.append("Nothing was skipped.")
+    return L
+
+
+def _num(v, fmt: str) -> str:
+    return "n/a" if v is None else format(v, fmt)
+
+
+def _pose_error_row(name, b: dict) -> str:
+    return (f"| {name} | {b['n']} / {b['n_targets']} | {_num(b['rot_deg'], '.1f')} | "
+            f"{_fmt(b['rot_within_15deg'])} | {_num(b['lateral_mm'], '.1f')} | "
+            f"{_fmt(b['lateral_rel'])} | {_num(b['depth_ratio'], '.3f')} | "
+            f"{_num(b['depth_mm'], '.1f')} |")
+
+
+def _pose_error_lines(m: dict) -> list[str]:
+    """Where the poses are wrong: rotation, sideways, depth (:mod:`mrpe_dr.metrics.breakdown`)."""
+    pe = m.get("pose_errors")
+    if not pe:
+        return []
+    head = ["| {} | targets with an estimate | rotation (deg) | within 15 deg (%) | lateral (mm) "
+            "| lateral (% d) | depth ratio | abs depth error (mm) |",
+            "|---|---|---|---|---|---|---|---|"]
+    L = ["", "## Pose errors (median over targets)", "",
+         "Of the estimate matched to each target: the rotation error is symmetry-aware (the "
+         "smallest over the object's symmetries; a uniformly random rotation has a median of ~132 deg), "
+         "the lateral error is the image-plane offset at the true depth, the depth ratio is "
+         "estimated / true depth.", ""]
+    L += [head[0].format("obj"), head[1]]
+    L += [_pose_error_row(o, b) for o, b in pe["per_object"].items()]
+    L.append(_pose_error_row("all", pe["all"]))
+    if pe.get("stages"):
+        L += ["", "Per stage, all targets:", "", head[0].format("stage"), head[1]]
+        L += [_pose_error_row(n, b) for n, b in pe["stages"].items()]
     return L
 
 

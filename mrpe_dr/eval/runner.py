@@ -70,14 +70,16 @@ def _run(cfg: EvalConfig, out: Path) -> dict:
     else:
         method, boxes = "results", "n/a (results mode: the boxes of the method that wrote the CSV)"
         rows, timing = score_results_file(cfg, split, out, skipped, skipped_detail, notes)
-    res, stages = _score(cfg, split, out, rows, models, renderer, stage_names, method, notes)
+    res, stages, pose_errors = _score(cfg, split, out, rows, models, renderer, stage_names,
+                                      method, notes)
     metrics = {k: res[k] for k in METRIC_KEYS}
     metrics.update(timing)
     metrics.update(boxes=boxes, method=method, skipped=dict(sorted(skipped.items())),
                    stages=stages, dataset=cfg.dataset, split=cfg.split,
                    checkpoint=cfg.checkpoint or None, results_file=cfg.results or None,
                    per_object={str(o): {k: po[k] for k in METRIC_KEYS if k in po}
-                               for o, po in res.get("per_object", {}).items()})
+                               for o, po in res.get("per_object", {}).items()},
+                   pose_errors=pose_errors)
     # ---- overlays (the final rows), report
     overlay_paths = []
     if cfg.n_overlays and split["images"]:
@@ -111,8 +113,11 @@ def _model_mode(cfg: EvalConfig, split: dict, out: Path, skipped: Counter, skipp
 
 def _score(cfg: EvalConfig, split: dict, out: Path, rows, models, renderer: _MetricRenderer,
            stage_names: list, method: str, notes: list):
-    """Scoring: the split's metrics (VSD where there is depth) and ADD(-S) 0.1d of each
-    intermediate stage; returns ``(evaluate_split's dict, stages)``."""
+    """Scoring: the split's metrics (VSD where there is depth), ADD(-S) 0.1d of each
+    intermediate stage and the pose errors' breakdown (:mod:`mrpe_dr.metrics.breakdown`) of the
+    final poses, per object, and of each stage; returns ``(evaluate_split's dict, stages,
+    breakdown)``."""
+    from ..metrics.breakdown import summarize_breakdown, target_breakdown
     from ..metrics.scores import add_s_recall, evaluate_split
 
     want_vsd = bool(cfg.vsd)
@@ -122,19 +127,26 @@ def _score(cfg: EvalConfig, split: dict, out: Path, rows, models, renderer: _Met
     rend = renderer.get() if has_depth else None
     gts_mm = _gts_mm(split["gts"])
     width = _image_width(cfg, split)
-    res = evaluate_split(split["targets"], gts_mm, _rows_mm(rows), models, cameras, width,
+    est_mm = _rows_mm(rows)
+    res = evaluate_split(split["targets"], gts_mm, est_mm, models, cameras, width,
                          _render_depth_fn(rend) if rend is not None else None,
                          vsd_delta=cfg.vsd_delta)
     # without depth (or vsd=false) our own note above says why VSD is missing
     notes += [n for n in res["notes"] if has_depth or not n.startswith("VSD not computed")]
     # ---- stages: ADD(-S) 0.1d of the intermediate poses
-    stages = {}
+    breakdown = summarize_breakdown(target_breakdown(res["per_target"], gts_mm, est_mm, models),
+                                    res["per_target"])
+    stages, breakdown["stages"] = {}, {}
     for n in stage_names:
         srows, _ = bop.load_results_csv(out / "stages" / f"{n}.csv")
-        stages[n] = add_s_recall(split["targets"], gts_mm, _rows_mm(srows), models)["add_s_0.1d"]
+        s_mm = _rows_mm(srows)
+        r = add_s_recall(split["targets"], gts_mm, s_mm, models)
+        stages[n] = r["add_s_0.1d"]
+        breakdown["stages"][n] = summarize_breakdown(
+            target_breakdown(r["per_target"], gts_mm, s_mm, models), r["per_target"])["all"]
     if method == "pnp":
         stages["pnp"] = res["add_s_0.1d"]
-    return res, stages
+    return res, stages, breakdown
 
 
 def _count_gt_without_model(cfg: EvalConfig, split: dict, skipped: Counter, skipped_detail: list,

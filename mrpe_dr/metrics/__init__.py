@@ -7,6 +7,8 @@
   its shortcuts), ``normalize_errors``.
 - :mod:`.scores`: ``evaluate_split`` (BOP19 AR_VSD / AR_MSSD / AR_MSPD / AR and ADD(-S)),
   ``add_s_recall`` (ADD(-S) of any estimate set), ``auc_posecnn`` (YCB-V AUC).
+- :mod:`.breakdown`: where a wrong pose is wrong (symmetry-aware rotation error, lateral offset,
+  depth ratio per target and as medians per object); ours, not bop_toolkit's.
 
 The caller converts from the package's metres to mm.
 """

@@ -33,6 +33,8 @@ Returned dict: ``G, E, mask_visib, mask`` (extractor, 64x64); ``F_q`` (the query
 ``v_xyz_c`` (B,M,3); ``R_c, t_c`` (candidates); ``R_m, t_m, idx_R, idx_t`` (medoid, indices of
 the chosen candidates); ``refined``: list of ``(R_k (B,3,3), t_k (B,3))``, one per iteration;
 ``R, t``: the final pose (the last refined one, the medoid when ``n_iters = 0``).
+``forward(..., ext=...)`` takes stage 1's outputs from the caller instead of the extractor (the
+ground-truth feature of the diagnostic :mod:`mrpe_dr.eval.refine`).
 """
 
 from __future__ import annotations
@@ -134,10 +136,14 @@ class MRPE(nn.Module):
         e = self.cfg.extractor
         return decode_geometry(G, e.feature, e.n_freqs)
 
-    def query(self, image: torch.Tensor, obj_index: torch.Tensor) -> tuple[dict, torch.Tensor]:
+    def query(self, image: torch.Tensor, obj_index: torch.Tensor,
+              ext: dict | None = None) -> tuple[dict, torch.Tensor]:
         """Stage 1: the extractor's outputs (dict ``G, E, mask_visib, mask``) and
-        ``F_q = [G_q, E_q, I_q, M_q-, M_q+]`` (B, 2C_g+5, 64, 64) of crops (B,3,S,S)."""
-        ext = self.extractor(image, obj_index)
+        ``F_q = [G_q, E_q, I_q, M_q-, M_q+]`` (B, 2C_g+5, 64, 64) of crops (B,3,S,S).
+        ``ext``: those outputs given instead of the extractor's (diagnostics: the ground-truth
+        feature, :mod:`mrpe_dr.eval.refine`)."""
+        if ext is None:
+            ext = self.extractor(image, obj_index)
         F_q = query_feature(ext["G"], ext["E"], resize_to_features(image, FEATURE_SIZE),
                             ext["mask_visib"], ext["mask"])
         return ext, F_q
@@ -179,7 +185,7 @@ class MRPE(nn.Module):
 
     def forward(self, image: torch.Tensor, obj_index: torch.Tensor, K_q: torch.Tensor,
                 refs: ReferenceBank, render_fn: RenderFn | None = None,
-                n_iters: int | None = None) -> dict:
+                n_iters: int | None = None, ext: dict | None = None) -> dict:
         if n_iters is None:
             n_iters = self.cfg.n_iters_train if self.training else self.cfg.n_iters_test
         if n_iters > 0 and render_fn is None:
@@ -190,7 +196,7 @@ class MRPE(nn.Module):
             raise ValueError(f"K_q must be (B,3,3) = {(B, 3, 3)}, got {tuple(K_q.shape)}")
         obj_index = obj_index.to(device=image.device, dtype=torch.long)
         self.set_compute_device(image.device)
-        ext, F_q = self.query(image, obj_index)
+        ext, F_q = self.query(image, obj_index, ext)
         F_heads = F_q.detach() if self.cfg.heads_detach_features else F_q
 
         # --- multi-reference refinement (batched over B*M) + Algorithm 1

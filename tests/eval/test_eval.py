@@ -73,6 +73,12 @@ def test_gt_as_results_scores_perfectly_and_writes_everything(tiny_ds, tmp_path)
     assert m["time_per_image_s"] == pytest.approx(0.25)
     assert m["time_per_object_s"] == pytest.approx(0.25 * 4 / N_TARGETS)
     assert m["method"] == "results" and m["skipped"] == {} and m["stages"] == {}
+    # the breakdown of perfect poses: no rotation, no offset, the right depth
+    pe = m["pose_errors"]
+    assert pe["all"]["n"] == N_TARGETS and pe["stages"] == {}
+    assert pe["all"]["rot_deg"] == pytest.approx(0.0, abs=1e-3)
+    assert pe["all"]["lateral_mm"] == pytest.approx(0.0, abs=1e-3)
+    assert pe["all"]["depth_ratio"] == pytest.approx(1.0)
     # every output file
     for f in ("results.csv", "metrics.json", "report.md", "config.yaml", "overlays.png"):
         assert (out / f).is_file(), f
@@ -130,9 +136,39 @@ def test_malformed_row_shifted_pose_and_non_target(tiny_ds, tmp_path):
     assert m["ar_mspd"] == pytest.approx(1 - failed / 10 / N_TARGETS)
     assert m["num_estimates"] == N_TARGETS
     rep = (out / "report.md").read_text()
+    assert "## Pose errors (median over targets)" in rep
     assert "malformed_row: 1" in rep and "res.csv:" in rep and "score" in rep
     assert any("VSD off" in n for n in m["notes"])
     assert not (out / "overlays.png").exists()
+
+
+def test_pose_error_breakdown_names_the_wrong_part(tiny_ds, tmp_path):
+    """Object 1 (asymmetric) turned 10 degrees about its x axis and 10 % too far along its line of
+    sight; object 2 (a cylinder, symmetric about z) turned 90 degrees about z, which is no error."""
+    root = tiny_ds["root"]
+    rows = gt_rows(root)
+    a = np.radians(10.0)
+    Rx = np.array([[1, 0, 0], [0, np.cos(a), -np.sin(a)], [0, np.sin(a), np.cos(a)]])
+    Rz = np.array([[0.0, -1, 0], [1, 0, 0], [0, 0, 1]])
+    for r in rows:
+        if r["obj_id"] == 1:
+            r["R"], r["t"] = r["R"] @ Rx, r["t"] * 1.1
+        else:
+            r["R"] = r["R"] @ Rz
+    csv = tmp_path / "res.csv"
+    bop.save_results_csv(csv, rows)
+    out = tmp_path / "out"
+    assert run_main("--dataset", root, "--results", csv, "--out", out, "vsd=false",
+                    "n_overlays=0") == 0
+    pe = metrics_of(out)["pose_errors"]["per_object"]
+    assert pe["1"]["n"] == 5 and pe["1"]["rot_deg"] == pytest.approx(10.0, abs=1e-3)
+    assert pe["1"]["depth_ratio"] == pytest.approx(1.1, abs=1e-5)
+    assert pe["1"]["lateral_mm"] == pytest.approx(0.0, abs=1e-3)
+    assert pe["1"]["rot_within_15deg"] == pytest.approx(1.0)
+    assert pe["2"]["rot_deg"] < 1.0  # the symmetry's discretisation step (max_sym_disc_step)
+    assert pe["2"]["depth_ratio"] == pytest.approx(1.0, abs=1e-6)
+    rep = (out / "report.md").read_text()
+    assert "| 1 | 5 / 5 | 10.0 | 100.0 | 0.0 |" in rep
 
 
 def test_results_mode_without_depth_skips_vsd_with_a_note(tiny_ds, tmp_path, monkeypatch):

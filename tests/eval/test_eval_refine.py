@@ -132,3 +132,68 @@ def test_command_writes_the_report(tiny_ds, tiny_ckpt, tmp_path, capsys):
     assert er.main(["--checkpoint", str(tiny_ckpt), "--dataset", tiny_ds["root"], "--scene-ids", "99",
                     "--out", str(tmp_path / "x")]) == 2
     assert "no instance" in capsys.readouterr().err
+
+
+class _ConstMultiHead(torch.nn.Module):
+    """A multi-reference head that ignores its input: every candidate is its reference's pose."""
+
+    def __init__(self, head):
+        super().__init__()
+        self.fc = head.fc
+
+    def prepare(self, F):
+        return F
+
+    def forward(self, F_q, F_r, r_index=None):
+        n = F_q.shape[0] * F_r.shape[1]
+        return torch.tensor(IDENTITY_6D).expand(n, 6), torch.zeros(n, 3)
+
+
+def test_ground_truth_outputs_decode_to_the_rendered_coordinates(tiny_ds, tiny_ckpt):
+    from mrpe_dr.model.extractor import FEATURE_SIZE
+
+    net, refs, batches, render_fn = _setup(tiny_ds, tiny_ckpt)
+    b = batches[0]
+    ext = er.ground_truth_outputs(net, b, render_fn)
+    r = render_fn(b["obj_id"], b["R"], b["t"], b["K"], FEATURE_SIZE, FEATURE_SIZE)
+    m = r["mask"] > 0.5
+    assert m.sum() > 100 and float(ext["E"].abs().max()) == 0.0
+    dec = net.decode(ext["G"])  # the PE of the rendered coordinates decodes back to them
+    # away from the box's faces (|x| = 1 wraps round to -1 in the lowest frequency)
+    inner = m[:, 0] & (r["coords"].abs().amax(1) < 0.999)
+    err = (dec - r["coords"]).abs().amax(1)[inner]
+    assert inner.sum() > 100 and float(err.max()) < 1e-3
+    assert torch.equal(ext["mask_visib"], b["mask_visib"].float() * r["mask"].float())
+
+
+def test_forward_takes_given_extractor_outputs(tiny_ds, tiny_ckpt):
+    net, refs, batches, render_fn = _setup(tiny_ds, tiny_ckpt)
+    b = batches[0]
+    ext = er.ground_truth_outputs(net, b, render_fn)
+
+    def no_extractor(*a, **k):
+        raise AssertionError("the extractor ran although its outputs were given")
+
+    net.eval()
+    net.extractor.forward = no_extractor
+    with torch.no_grad():
+        out = net(b["image"], b["obj_index"], b["K"], refs, n_iters=0, ext=ext)
+    C = ext["G"].shape[1]
+    torch.testing.assert_close(out["F_q"][:, :C], ext["G"])
+    torch.testing.assert_close(out["F_q"][:, C:2 * C], ext["E"])
+
+
+def test_feature_or_heads_with_a_head_that_ignores_the_feature(tiny_ds, tiny_ckpt):
+    """A head blind to its input gives the same poses on both features, and its candidates are
+    the references (as near as the nearest reference, up to the allocentric correction)."""
+    net, refs, batches, render_fn = _setup(tiny_ds, tiny_ckpt)
+    net.multi_head = _ConstMultiHead(net.multi_head)
+    rep = er.evaluate_refinement(net, refs, batches, render_fn, iters=1)
+    own, gt = rep["feature_or_heads"]["extractor"], rep["feature_or_heads"]["ground_truth"]
+    assert own == pytest.approx(gt, abs=1e-4)
+    assert rep["stages_ground_truth_feature"]["medoid"] == pytest.approx(rep["stages"]["medoid"],
+                                                                         abs=1e-4)
+    assert own["best_candidate_deg"] == pytest.approx(own["nearest_reference_deg"], abs=15.0)
+    text = er.format_report(dict(rep, checkpoint="x", step=0, dataset="d", split="test",
+                                 scene_ids=None, objects=[1], fc_activation="relu"))
+    assert "| ground truth |" in text and "nearest of the M references" in text
