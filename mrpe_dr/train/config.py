@@ -90,6 +90,11 @@ class OptimConfig:
     clipped together, the heads set the extractor's factor from step to step (median 0.29).
     With `model.heads_detach_features` the extractor then trains exactly as on the feature
     losses alone (docs/results.md, fifteenth step). The log has both norms."""
+    heads_lr_mult: float = field(default=1.0, metadata={"min": 1e-6})
+    """The pose heads' learning rate as a multiple of `lr` (their own AdamW parameter group; the
+    warm-up and cosine scale both groups alike). 1: one group, as the paper. On the bench at 3000
+    steps the multi-reference head, not the feature, holds the asymmetric poses at 0 %: with the
+    ground-truth feature its rotations are as random (docs/results.md, seventeenth step)."""
     fused: bool = True
     """AdamW's fused kernel (torch's ``fused=True``: one vectorised pass per tensor instead of a
     dozen element-wise ops): the same update up to float rounding; on 2 CPU cores 11 instead of

@@ -33,7 +33,7 @@ from .config import RESUMABLE_KEYS, TrainConfig
 from .log import advance_bar, append_jsonl, last_logged_step, plot_log, progress_bar, truncate_log
 from .schedule import StepSampler, lr_factor, lr_lambda, occlusion_generator
 
-__all__ = ["Trainer", "clip_grad_norms", "freeze_batchnorm", "set_adamw_fused", "sigterm_as_interrupt"]
+__all__ = ["Trainer", "optimizer_groups", "clip_grad_norms", "freeze_batchnorm", "set_adamw_fused", "sigterm_as_interrupt"]
 
 
 def set_adamw_fused(opt: torch.optim.Optimizer, fused: bool) -> None:
@@ -54,6 +54,17 @@ def set_adamw_fused(opt: torch.optim.Optimizer, fused: bool) -> None:
                 if torch.is_tensor(st.get("step")):
                     st["step"] = st["step"].to(device=p.device, dtype=torch.float32)
     opt._step_supports_amp_scaling = ok  # as Adam.__init__ sets it for the chosen kernel
+
+
+def optimizer_groups(parts: dict[str, list[torch.nn.Parameter]], lr: float,
+                     heads_lr_mult: float = 1.0) -> list[dict]:
+    """AdamW's parameter groups: one group of all ``parts`` at ``lr`` when ``heads_lr_mult`` is
+    1 (so that checkpoints of one group resume), else the extractor at ``lr`` and the heads at
+    ``lr * heads_lr_mult``. ``parts``: ``{'extractor': [...], 'heads': [...]}``."""
+    if heads_lr_mult == 1.0:
+        return [{"params": [p for ps in parts.values() for p in ps], "lr": lr}]
+    return [{"params": list(parts["extractor"]), "lr": lr},
+            {"params": list(parts["heads"]), "lr": lr * heads_lr_mult}]
 
 
 def clip_grad_norms(groups: dict[str, list[torch.nn.Parameter]], max_norm: float,
@@ -235,12 +246,13 @@ class Trainer:
     def _build_optim(self) -> None:
         """AdamW, the warm-up + cosine schedule, the step counters and the output folder."""
         cfg = self.cfg
-        self.opt = torch.optim.AdamW(self.model.parameters(), lr=cfg.optim.lr,
-                                     weight_decay=cfg.optim.weight_decay)
-        set_adamw_fused(self.opt, cfg.optim.fused)
         ext = {id(p) for p in self.model.extractor.parameters()}
         self.param_parts = {"extractor": list(self.model.extractor.parameters()),
                             "heads": [p for p in self.model.parameters() if id(p) not in ext]}
+        self.opt = torch.optim.AdamW(optimizer_groups(self.param_parts, cfg.optim.lr,
+                                                      cfg.optim.heads_lr_mult),
+                                     lr=cfg.optim.lr, weight_decay=cfg.optim.weight_decay)
+        set_adamw_fused(self.opt, cfg.optim.fused)
         self.sched = torch.optim.lr_scheduler.LambdaLR(self.opt, lr_lambda(cfg.optim))
         self.step = 0
         self.train_time = 0.0  # summed step wall time (s), kept in the checkpoint
@@ -551,7 +563,10 @@ class Trainer:
         self.train_time += dt
         self.set_time_lr()
         times = self.timer.pop()
-        return {"step": self.step, "lr": self.opt.param_groups[0]["lr"], "s_per_step": dt,
+        lrs = {"lr": self.opt.param_groups[0]["lr"]}
+        if len(self.opt.param_groups) > 1:
+            lrs["lr_heads"] = self.opt.param_groups[1]["lr"]
+        return {"step": self.step, **lrs, "s_per_step": dt,
                 "train_time_s": self.train_time, **parts,
                 **{f"t_{k}": v for k, v in times.items()}}
 

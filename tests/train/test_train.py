@@ -265,3 +265,40 @@ def test_clip_grad_norms_joint_equals_torch_and_measures_without_a_limit():
     n = clip_grad_norms({"x": ours, "none": free}, 0.0)
     assert n["none"] == 0.0 and n["total"] == pytest.approx(n["x"])
     assert all(torch.equal(p.grad, q) for p, q in zip(ours, before))
+
+
+def test_optimizer_groups_by_hand():
+    from mrpe_dr.train.trainer import optimizer_groups
+
+    a, b = [torch.nn.Parameter(torch.zeros(2))], [torch.nn.Parameter(torch.zeros(3))]
+    one = optimizer_groups({"extractor": a, "heads": b}, 1e-3)
+    assert len(one) == 1 and one[0]["lr"] == 1e-3 and len(one[0]["params"]) == 2
+    two = optimizer_groups({"extractor": a, "heads": b}, 1e-3, 3.0)
+    assert [g["lr"] for g in two] == [1e-3, pytest.approx(3e-3)]
+    assert two[0]["params"][0] is a[0] and two[1]["params"][0] is b[0]
+
+
+def test_heads_lr_mult_scales_the_heads_rate_through_the_schedule(tiny_ds, tiny_refs, tmp_path):
+    """Two groups; the warm-up and cosine scale both alike; the log has both rates; the first
+    AdamW step moves a head parameter by ~3x the extractor's rate (|update| = lr at step 1)."""
+    import json
+
+    cfg = _cfg(tiny_ds, tiny_refs, tmp_path / "run", [
+        "optim.steps=3", "optim.batch_size=2", "log_every=1", "optim.lr=1e-3",
+        "optim.warmup_steps=1", "optim.heads_lr_mult=3", "optim.weight_decay=0",
+        "optim.grad_clip=0"])
+    tr = Trainer(cfg)
+    assert len(tr.opt.param_groups) == 2
+    ext0 = [p.detach().clone() for p in tr.param_parts["extractor"]]
+    heads0 = [p.detach().clone() for p in tr.param_parts["heads"]]
+    tr.train_step(next(iter(tr.loader(0))))
+    lr0 = 1e-3 * 1 / 2  # warm-up factor of step 0: (0 + 1) / (1 + 1)
+    # Adam's first step moves every parameter with a non-zero gradient by lr (sign of the grad)
+    d_ext = max(float((p.detach() - q).abs().max()) for p, q in zip(tr.param_parts["extractor"], ext0))
+    d_heads = max(float((p.detach() - q).abs().max()) for p, q in zip(tr.param_parts["heads"], heads0))
+    assert d_ext == pytest.approx(lr0, rel=1e-3) and d_heads == pytest.approx(3 * lr0, rel=1e-3)
+    tr2 = Trainer(_cfg(tiny_ds, tiny_refs, tmp_path / "run2", [
+        "optim.steps=3", "optim.batch_size=2", "log_every=1", "optim.heads_lr_mult=3"]))
+    tr2.run()
+    rows = [json.loads(x) for x in (tmp_path / "run2" / "log.jsonl").read_text().splitlines()]
+    assert all(r["lr_heads"] == pytest.approx(3 * r["lr"]) for r in rows)
