@@ -21,12 +21,16 @@ its ground-truth ``bbox_visib`` exactly like ``eval`` with ground-truth boxes, t
 * **feature or heads?**: the same stages with the extractor's outputs replaced by the ground
   truth (``G`` encoded from the coordinates rendered at the true pose, ``E = 0``, the rendered
   masks; ``--no-oracle`` skips it), and for both inputs the median rotation error of the best of
-  the M candidates and of the nearest of the M references themselves: a medoid that is as wrong
-  with the true feature as with the predicted one says the multi-reference head is the limit,
-  not the feature; candidates no nearer than the references say the head has learnt no rotation;
+  the M candidates and of the nearest of the M references themselves (compared as allocentric
+  rotations, as an identity update would carry it over): a medoid that is as wrong with the true
+  feature as with the predicted one says the multi-reference head is the limit, not the feature;
+  candidates no nearer than the references say the head has learnt no rotation. The ground
+  truth's ``G`` is encoded at the true pose, not at a canonical symmetric one: for the
+  asymmetric objects (the default) there is no choice;
 * **units**: how many units of each pose head's two FC layers are positive for at least one
   input of the run (the multi-reference head over all query-reference pairs, the refinement head
-  over every iteration of both parts): a ReLU unit that is positive for none gets no gradient and
+  over every iteration of the stages and the response, not the ground-truth feature's
+  passes): a ReLU unit that is positive for none gets no gradient and
   never comes back (see :mod:`mrpe_dr.model.heads`).
 
 Writes ``refine.json`` and ``refine.md`` into ``--out`` (default beside the checkpoint,
@@ -117,12 +121,15 @@ class _ActiveUnits:
 
     def __init__(self, head: torch.nn.Module):
         self.seen: dict[int, torch.Tensor] = {}
+        self.counting = True  # off: the forward passes on the ground-truth feature
         self.handles = []
         for i in (2, 4):  # fc = Flatten, Linear, act, Linear, act
             self.handles.append(head.fc[i].register_forward_hook(self._hook(i)))
 
     def _hook(self, i):
         def f(_m, _inp, out):
+            if not self.counting:
+                return
             pos = (out.detach() > 0).flatten(0, -2).any(0)
             self.seen[i] = pos if i not in self.seen else self.seen[i] | pos
         return f
@@ -149,12 +156,20 @@ def ground_truth_outputs(net, b: dict, render_fn) -> dict:
 
 def _candidate_errors(out: dict, refs, b: dict) -> dict:
     """Per instance (B,): rotation error (deg) of the medoid, of the best of the M candidates
-    and of the nearest of the M references."""
-    R_gt = b["R"].float()
-    R_ref = refs.R[b["obj_index"].to(refs.R.device)].to(R_gt)  # (B, M, 3, 3)
+    and of the nearest of the M references. A reference is compared as the candidate an
+    identity update would make of it (:func:`~mrpe_dr.geometry.untangled_update` keeps the
+    allocentric rotation): its allocentric rotation against the query's, so that the two
+    viewing rays' difference does not count."""
+    from ..geometry import egocentric_to_allocentric
+
+    R_gt, t_gt = b["R"].float(), b["t"].float()
+    rows = b["obj_index"].to(refs.R.device)
+    R_ref, t_ref = refs.R[rows].to(R_gt), refs.t[rows].to(R_gt)  # (B, M, 3, 3), (B, M, 3)
+    allo_ref = egocentric_to_allocentric(R_ref, t_ref)
+    allo_gt = egocentric_to_allocentric(R_gt, t_gt)[:, None]
     return {"medoid_deg": rotation_error_deg(out["R_m"].float(), R_gt),
             "best_candidate_deg": rotation_error_deg(out["R_c"].float(), R_gt[:, None]).min(-1).values,
-            "nearest_reference_deg": rotation_error_deg(R_ref, R_gt[:, None]).min(-1).values}
+            "nearest_reference_deg": rotation_error_deg(allo_ref, allo_gt).min(-1).values}
 
 
 def _record_stages(stage_err: dict, out: dict, R_gt, t_gt) -> None:
@@ -187,8 +202,10 @@ def evaluate_refinement(net, refs, batches, render_fn, iters: int = 3, depth: fl
             _record_stages(stage_err, out, R_gt, t_gt)
             cand["extractor"].append(_candidate_errors(out, refs, b))
             if oracle:
+                multi.counting = single.counting = False  # the units are the real input's
                 out_gt = net(b["image"], b["obj_index"], b["K"], refs, render_fn=render_fn,
                              n_iters=iters, ext=ground_truth_outputs(net, b, render_fn))
+                multi.counting = single.counting = True
                 _record_stages(stage_err_gt, out_gt, R_gt, t_gt)
                 cand["ground_truth"].append(_candidate_errors(out_gt, refs, b))
             F_q = out["F_q"]  # the query feature of this forward: the extractor runs once
@@ -293,7 +310,8 @@ def format_report(rep: dict) -> str:
                          f"{e['depth_rel']:.4f} |")
     if rep.get("feature_or_heads"):
         lines += ["", "feature or heads? median rotation error (deg) of the multi-reference stage "
-                  "(a uniformly random rotation: ~132):", "",
+                  "(uniformly random rotations: ~132 for one, ~86 / 68 / 54 for the best of 4 / 8 "
+                  "/ 16):", "",
                   "| feature | medoid | best of the M candidates | nearest of the M references "
                   "| medoid within 15 deg (%) |", "|---|---|---|---|---|"]
         for src, e in rep["feature_or_heads"].items():

@@ -15,10 +15,13 @@ matched to each target (:func:`mrpe_dr.metrics.scores.add_s_recall`'s ``per_targ
   ``|| t_e,xy / t_e,z - t_g,xy / t_g,z || * t_g,z`` (mm), against the ground-truth pose under
   the symmetry chosen for ``rot_deg`` (its origin ``R_g t_s + t_g``);
 - ``depth_ratio``: ``t_e,z / t_g,z`` (1 = right depth; the median shows a bias to far or near) and
-  ``depth_mm = |t_e,z - t_g,z|``.
+  ``depth_mm = |t_e,z - t_g,z|``, with ``t_g`` the origin under the chosen symmetry.
 
-Conventions: poses ``x_cam = R x_obj + t``, mm; a target without an estimate has no breakdown
-(it counts in ``n_targets`` but not in ``n``).
+The estimate of a target is the one BOP's matching gave it; a target left unmatched because its
+estimate is a diameter or more away (ADD(-S) is then ``inf``, which no threshold accepts) takes
+the estimate of its image and object nearest to it in translation, so the worst poses are in the
+medians too. Conventions: poses ``x_cam = R x_obj + t``, mm; a target of an image without any
+estimate of its object has no breakdown (it counts in ``n_targets``, not in ``n``).
 """
 
 from __future__ import annotations
@@ -73,22 +76,33 @@ def symmetry_aware_errors(R_e, t_e, R_g, t_g, syms: Sequence[Mapping] | None = N
 
 def target_breakdown(per_target: Sequence[Mapping], gts: Mapping, estimates: Sequence[Mapping],
                      models: Mapping) -> list[dict]:
-    """:func:`symmetry_aware_errors` of the estimate matched to each target.
+    """:func:`symmetry_aware_errors` of the estimate of each target (module docstring).
 
-    ``per_target``: :func:`~mrpe_dr.metrics.scores.add_s_recall`'s list (``est_id`` -1: none);
-    ``gts``: ``{(scene_id, im_id): [{obj_id, R, t}]}``; ``estimates``: the list ``est_id``
-    indexes; ``models``: ``{obj_id: {'syms', 'diameter'}}``. Returns one dict per target with an
-    estimate: its ``scene_id, im_id, obj_id, gt_id``, ``diameter`` and the errors."""
+    ``per_target``: :func:`~mrpe_dr.metrics.scores.add_s_recall`'s list (``est_id`` -1: not
+    matched); ``gts``: ``{(scene_id, im_id): [{obj_id, R, t}]}``; ``estimates``: the list
+    ``est_id`` indexes; ``models``: ``{obj_id: {'syms', 'diameter'}}``. Returns one dict per
+    target with an estimate: its ``scene_id, im_id, obj_id, gt_id``, ``diameter``, ``matched``
+    (False: the nearest estimate of an unmatched target) and the errors."""
+    by_key: dict[tuple, list[int]] = {}
+    for i, e in enumerate(estimates):
+        by_key.setdefault((int(e["scene_id"]), int(e["im_id"]), int(e["obj_id"])), []).append(i)
     out = []
     for p in per_target:
-        if p["est_id"] < 0:
-            continue
-        est = estimates[p["est_id"]]
         gt = gts[(p["scene_id"], p["im_id"])][p["gt_id"]]
+        k = p["est_id"]
+        if k < 0:
+            cands = by_key.get((int(p["scene_id"]), int(p["im_id"]), int(p["obj_id"])), [])
+            if not cands:
+                continue
+            t_g = np.asarray(gt["t"], np.float64).reshape(3)
+            k = min(cands, key=lambda i: float(np.linalg.norm(
+                np.asarray(estimates[i]["t"], np.float64).reshape(3) - t_g)))
+        est = estimates[k]
         o = int(p["obj_id"])
         e = symmetry_aware_errors(est["R"], est["t"], gt["R"], gt["t"], models[o].get("syms"))
         out.append({"scene_id": p["scene_id"], "im_id": p["im_id"], "obj_id": o,
-                    "gt_id": p["gt_id"], "diameter": float(models[o]["diameter"]), **e})
+                    "gt_id": p["gt_id"], "diameter": float(models[o]["diameter"]),
+                    "matched": p["est_id"] >= 0, **e})
     return out
 
 

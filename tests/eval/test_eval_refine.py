@@ -163,7 +163,13 @@ def test_ground_truth_outputs_decode_to_the_rendered_coordinates(tiny_ds, tiny_c
     inner = m[:, 0] & (r["coords"].abs().amax(1) < 0.999)
     err = (dec - r["coords"]).abs().amax(1)[inner]
     assert inner.sum() > 100 and float(err.max()) < 1e-3
-    assert torch.equal(ext["mask_visib"], b["mask_visib"].float() * r["mask"].float())
+    with torch.no_grad():
+        real = net.extractor(b["image"], b["obj_index"])
+    for k, v in real.items():  # what the extractor returns, in shape and dtype
+        assert ext[k].shape == v.shape and ext[k].dtype == v.dtype, k
+    assert set(ext) == set(real)
+    vis = ext["mask_visib"]  # the visible part of the amodal mask, and not all of it here
+    assert bool((vis <= ext["mask"]).all()) and 0 < float(vis.sum()) <= float(ext["mask"].sum())
 
 
 def test_forward_takes_given_extractor_outputs(tiny_ds, tiny_ckpt):
@@ -193,7 +199,10 @@ def test_feature_or_heads_with_a_head_that_ignores_the_feature(tiny_ds, tiny_ckp
     assert own == pytest.approx(gt, abs=1e-4)
     assert rep["stages_ground_truth_feature"]["medoid"] == pytest.approx(rep["stages"]["medoid"],
                                                                          abs=1e-4)
-    assert own["best_candidate_deg"] == pytest.approx(own["nearest_reference_deg"], abs=15.0)
+    # an identity update keeps each reference's allocentric rotation: the best candidate is
+    # the nearest reference, compared allocentrically, up to the angle between the candidate's
+    # ray (the reference's crop pixel, v_xy = 0) and the true one (a few pixels of the crop)
+    assert own["best_candidate_deg"] == pytest.approx(own["nearest_reference_deg"], abs=2.0)
     text = er.format_report(dict(rep, checkpoint="x", step=0, dataset="d", split="test",
                                  scene_ids=None, objects=[1], fc_activation="relu"))
     assert "| ground truth |" in text and "nearest of the M references" in text

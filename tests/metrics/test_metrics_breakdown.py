@@ -61,8 +61,9 @@ def test_lateral_and_depth_hand_worked():
 
 
 def test_symmetric_flip_is_no_rotation_error_and_offset_symmetry_moves_the_origin():
-    # a box symmetric under a 180-degree turn about z through the point (0, 0, 10) of the model
-    info = {"symmetries_discrete": [[-1, 0, 0, 0, 0, -1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1]]}
+    # a box symmetric under a 180-degree turn about the z axis through the model point
+    # p = (10, 0, 0): x -> R_s x + t_s with R_s = Rz(180), t_s = p - R_s p = (20, 0, 0)
+    info = {"symmetries_discrete": [[-1, 0, 0, 20, 0, -1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1]]}
     syms = symmetry_transformations(info)
     R_g = rot([0.3, -0.2, 1.0], 0.7)
     t_g = np.array([5.0, -3.0, 600.0])
@@ -71,6 +72,9 @@ def test_symmetric_flip_is_no_rotation_error_and_offset_symmetry_moves_the_origi
     t_e = R_g @ flip["t"].ravel() + t_g
     without = symmetry_aware_errors(R_e, t_e, R_g, t_g)
     assert without["rot_deg"] == pytest.approx(180.0, abs=1e-6)
+    # the flipped pose's origin is 20 mm (rotated by R_g) away from the GT's: without the
+    # symmetry's translation that would read as an offset
+    assert np.linalg.norm(t_e - t_g) == pytest.approx(20.0)
     e = symmetry_aware_errors(R_e, t_e, R_g, t_g, syms)
     assert e["sym_index"] == 1
     assert e["rot_deg"] == pytest.approx(0.0, abs=1e-6)
@@ -110,6 +114,24 @@ def test_target_breakdown_follows_the_matching_and_summary_medians():
     assert s["per_object"][1]["depth_ratio"] == pytest.approx(1.02)
     assert s["per_object"][2]["n"] == 1 and s["per_object"][2]["n_targets"] == 2
     assert s["per_object"][2]["lateral_rel"] == pytest.approx(0.0, abs=1e-12)
+
+
+def test_an_estimate_a_diameter_away_is_in_the_breakdown():
+    """ADD is inf beyond a diameter and no threshold matches it; the breakdown keeps it."""
+    pts = box_points()
+    models = {1: {"pts": pts, "diameter": 100.0, "syms": [{"R": np.eye(3), "t": np.zeros(3)}],
+                  "symmetric": False}}
+    R, t = np.eye(3), np.array([0.0, 0.0, 500.0])
+    gts = {(1, 0): [{"obj_id": 1, "R": R, "t": t}]}
+    targets = [{"scene_id": 1, "im_id": 0, "obj_id": 1, "inst_count": 1}]
+    far = [{"scene_id": 1, "im_id": 0, "obj_id": 1, "score": 1.0, "R": R, "t": t * 1.5}]
+    r = add_s_recall(targets, gts, far, models)
+    assert r["per_target"][0]["est_id"] == -1  # BOP's matching leaves it out
+    rows = target_breakdown(r["per_target"], gts, far, models)
+    assert len(rows) == 1 and not rows[0]["matched"]
+    assert rows[0]["depth_ratio"] == pytest.approx(1.5) and rows[0]["depth_mm"] == pytest.approx(250.0)
+    # no estimate of the object in the image at all: no row
+    assert target_breakdown(r["per_target"], gts, [], models) == []
 
 
 def test_summary_of_an_object_without_estimates():
