@@ -58,13 +58,11 @@ PERTURBATIONS = ("depth_far", "depth_near", "rotation", "lateral")
 
 
 def rotation_error_deg(R: torch.Tensor, R_gt: torch.Tensor) -> torch.Tensor:
-    """Geodesic angle (degrees) between rotations: R, R_gt (..., 3, 3) -> (...); ``atan2`` of
-    the sine and cosine of ``R_gt^T R``, accurate near 0 and 180 degrees, unlike ``acos``."""
-    D = R_gt.transpose(-1, -2) @ R
-    c = (D.diagonal(dim1=-2, dim2=-1).sum(-1) - 1.0) / 2.0
-    s = torch.stack((D[..., 2, 1] - D[..., 1, 2], D[..., 0, 2] - D[..., 2, 0],
-                     D[..., 1, 0] - D[..., 0, 1]), -1).norm(dim=-1) / 2.0
-    return torch.rad2deg(torch.atan2(s, c))
+    """Geodesic angle (degrees) between rotations: R, R_gt (..., 3, 3) -> (...);
+    :func:`~mrpe_dr.geometry.geodesic_distance_safe` (``atan2``, accurate near 0 and 180)."""
+    from ..geometry import geodesic_distance_safe
+
+    return torch.rad2deg(geodesic_distance_safe(R_gt, R))
 
 
 def pose_errors(R: torch.Tensor, t: torch.Tensor, R_gt: torch.Tensor, t_gt: torch.Tensor) -> dict:
