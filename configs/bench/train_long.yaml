@@ -21,12 +21,18 @@ model:
   n_iters_test: 4
   precision: auto           # bf16 autocast where the CPU has AMX / AVX-512 BF16 (~1.8x), else fp32
   channels_last: true
+  heads_detach_features: true   # the pose losses train the heads alone (issue 28, fourteenth step)
 optim:
   lr: 1.0e-3
   steps: 80000
   batch_size: 16
   warmup_steps: 50
+  grad_clip_per_part: true      # the heads' gradient does not scale the extractor's (fifteenth step)
   time_budget_min: 480
+aug:                            # off on the bench (issue 28, sixteenth to eighteenth steps): its test
+  occlusion: false              # images come from the training's renderer with ground-truth or 10 %-
+  dzi: false                    # shifted boxes; on real images keep them on (configs/train.yaml)
+  color: false
 seed: 0
 log_every: 10
 ckpt_every: 100
