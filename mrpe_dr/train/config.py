@@ -104,10 +104,22 @@ class OptimConfig:
     """Share of training (of `steps`, or of the time budget) that trains the extractor alone on
     the feature losses lambda (L_G + L_E + L_M) before the joint training; the pose heads are
     not run then (cheaper steps). 0: joint training from the start (the paper)."""
+    heads_tail: float = field(default=0.0, metadata={"min": 0.0, "max": 1.0})
+    """Share of training at the end (of `steps`, or of the time budget) that trains the pose
+    heads alone on a frozen extractor: it runs in eval mode (BatchNorm statistics kept) without
+    gradient, so a step skips its backward pass and its update. Where the feature has stopped
+    improving and the heads have not (bench-lm, docs/results.md, eighteenth step), the rest of
+    the budget buys more head steps. 0: off, joint training to the end (the paper)."""
     time_budget_min: float = field(default=0.0, metadata={"min": 0.0})
     """Train for this many minutes of step wall time (kept across resumes) and run the warm-up +
     cosine schedule over that time instead of over `steps` (which stays an upper bound); 0: off.
     For comparisons at equal wall-clock (bench/learning_speed.py)."""
+
+    def validate(self) -> None:
+        if self.extractor_warmup + self.heads_tail > 1.0:
+            raise ValueError(f"optim.extractor_warmup ({self.extractor_warmup}) + optim.heads_tail "
+                             f"({self.heads_tail}) must be <= 1: the extractor-alone start and the "
+                             "heads-alone end may not overlap")
 
 
 @dataclass

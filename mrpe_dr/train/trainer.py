@@ -121,6 +121,19 @@ def freeze_batchnorm(model: torch.nn.Module) -> int:
     return len(bns)
 
 
+@contextmanager
+def eval_mode(module: torch.nn.Module):
+    """Within the block ``module`` is in eval mode; after it, every submodule has the mode it
+    had before (``module.train()`` would undo a :func:`freeze_batchnorm`)."""
+    modes = [(m, m.training) for m in module.modules()]
+    module.eval()
+    try:
+        yield module
+    finally:
+        for m, mode in modes:
+            m.training = mode
+
+
 class _Timer:
     """Accumulates wall time per named stage (forward hooks + explicit scopes)."""
 
@@ -369,18 +382,23 @@ class Trainer:
         gw = self.feature_weights()
         if gw is not None:
             target["G_weight"] = gw.to(dev)
-        warm = self.in_extractor_warmup()
+        warm, heads_only = self.in_extractor_warmup(), self.in_heads_tail()
         if warm:
             ext = self.model.extractor(image, oi)
             loss, parts = self.criterion.features_only(ext, target)
+        elif heads_only:  # the frozen extractor's feature, as at test (eval mode, no gradient)
+            with torch.no_grad(), eval_mode(self.model.extractor):
+                ext = self.model.extractor(image, oi)
+            out = self.model(image, oi, b["K"], self.refs, render_fn=self.render, ext=ext)
+            loss, parts = self.criterion(out, target, sym_R, sym_t)  # L_G, L_E, L_M: logged only
         else:
             out = self.net(image, oi, b["K"], self.refs, render_fn=self.render)
             loss, parts = self.criterion(out, target, sym_R, sym_t)
         with self.timer.scope("backward"):
             self.opt.zero_grad(set_to_none=True)
             loss.backward()
-            if warm and self.distributed:  # the extractor ran outside DDP: average by hand
-                for p in self.model.extractor.parameters():
+            if (warm or heads_only) and self.distributed:  # ran outside DDP: average by hand
+                for p in self.param_parts["extractor" if warm else "heads"]:
                     if p.grad is not None:
                         dist.all_reduce(p.grad)
                         p.grad /= self.world
@@ -441,6 +459,12 @@ class Trainer:
     def in_extractor_warmup(self) -> bool:
         """Whether this step trains the extractor alone (``optim.extractor_warmup``)."""
         return self.progress() < self.cfg.optim.extractor_warmup
+
+    def in_heads_tail(self) -> bool:
+        """Whether this step trains the pose heads alone on the frozen extractor
+        (``optim.heads_tail``)."""
+        h = self.cfg.optim.heads_tail
+        return h > 0 and self.progress() >= 1.0 - h
 
     def finished(self) -> bool:
         """``steps`` reached, or the time budget spent."""

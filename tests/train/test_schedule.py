@@ -6,7 +6,7 @@ import math
 import pytest
 import torch
 
-from mrpe_dr.config import load_config
+from mrpe_dr.config import ConfigError, load_config
 from mrpe_dr.train import OptimConfig, TrainConfig, Trainer, lr_factor
 
 from test_train import TINY
@@ -51,6 +51,48 @@ def test_extractor_warmup_trains_only_the_extractor(tiny_ds, tiny_refs, tmp_path
     assert not tr.in_extractor_warmup()
     parts = tr.train_step(next(it))
     assert parts["pose_candidates"] > 0 and parts["pose_refined"] > 0
+
+
+def test_heads_tail_trains_only_the_heads(tiny_ds, tiny_refs, tmp_path):
+    tr = _trainer(tiny_ds, tiny_refs, tmp_path / "h", [
+        "optim.steps=4", "optim.batch_size=2", "optim.heads_tail=0.5", "optim.warmup_steps=0",
+        "log_every=1", "ckpt_every=100"])
+    tr.model.train()
+    it = iter(tr.loader(0))
+    tr.step = 1                                                  # 1 / 4 < 0.5: joint
+    assert not tr.in_heads_tail()
+    ext0 = {k: v.clone() for k, v in tr.model.extractor.state_dict().items()}
+    parts = tr.train_step(next(it))
+    assert parts["grad_norm_extractor"] > 0
+    assert any(not torch.equal(v, ext0[k]) for k, v in tr.model.extractor.state_dict().items())
+    tr.step = 2                                                  # 2 / 4 = 0.5: heads alone from here
+    assert tr.in_heads_tail()
+    ext1 = {k: v.clone() for k, v in tr.model.extractor.state_dict().items()}
+    heads1 = {k: v.clone() for k, v in tr.model.state_dict().items() if k.startswith(("multi_head", "single_head"))}
+    parts = tr.train_step(next(it))
+    assert parts["pose_candidates"] > 0 and parts["pose_refined"] > 0 and parts["feat"] > 0
+    assert parts["grad_norm_extractor"] == 0 and parts["grad_norm_heads"] > 0
+    # weights and BatchNorm statistics alike: the extractor is frozen
+    assert all(torch.equal(v, ext1[k]) for k, v in tr.model.extractor.state_dict().items())
+    assert any(not torch.equal(v, heads1[k]) for k, v in tr.model.state_dict().items()
+               if k.startswith(("multi_head", "single_head")))
+    assert tr.model.training and all(m.training for m in tr.model.extractor.modules())
+
+
+def test_eval_mode_restores_each_submodules_mode():
+    from mrpe_dr.train.trainer import eval_mode, freeze_batchnorm
+
+    net = torch.nn.Sequential(torch.nn.Conv2d(1, 2, 1), torch.nn.BatchNorm2d(2))
+    net.train()
+    freeze_batchnorm(net)                                        # the BatchNorm in eval, the conv not
+    with eval_mode(net):
+        assert not any(m.training for m in net.modules())
+    assert net.training and net[0].training and not net[1].training
+
+
+def test_heads_tail_and_extractor_warmup_may_not_overlap(tmp_path):
+    with pytest.raises(ConfigError, match="heads_tail"):
+        load_config(TrainConfig, None, ["optim.extractor_warmup=0.6", "optim.heads_tail=0.5"])
 
 
 def test_time_budget_stops_and_is_kept_in_the_checkpoint(tiny_ds, tiny_refs, tmp_path):
