@@ -34,7 +34,8 @@ Returned dict: ``G, E, mask_visib, mask`` (extractor, 64x64); ``F_q`` (the query
 the chosen candidates); ``refined``: list of ``(R_k (B,3,3), t_k (B,3))``, one per iteration;
 ``R, t``: the final pose (the last refined one, the medoid when ``n_iters = 0``).
 ``forward(..., ext=...)`` takes stage 1's outputs from the caller instead of the extractor (the
-ground-truth feature of the diagnostic :mod:`mrpe_dr.eval.refine`).
+ground-truth feature of the diagnostic :mod:`mrpe_dr.eval.refine`; the frozen extractor's of the
+trainer's ``optim.heads_tail``).
 """
 
 from __future__ import annotations
@@ -140,8 +141,8 @@ class MRPE(nn.Module):
               ext: dict | None = None) -> tuple[dict, torch.Tensor]:
         """Stage 1: the extractor's outputs (dict ``G, E, mask_visib, mask``) and
         ``F_q = [G_q, E_q, I_q, M_q-, M_q+]`` (B, 2C_g+5, 64, 64) of crops (B,3,S,S).
-        ``ext``: those outputs given instead of the extractor's (diagnostics: the ground-truth
-        feature, :mod:`mrpe_dr.eval.refine`)."""
+        ``ext``: those outputs given instead of the extractor's (the trainer's heads tail; the
+        ground-truth feature of the diagnostic :mod:`mrpe_dr.eval.refine`)."""
         if ext is None:
             ext = self.extractor(image, obj_index)
         F_q = query_feature(ext["G"], ext["E"], resize_to_features(image, FEATURE_SIZE),

@@ -107,9 +107,11 @@ class OptimConfig:
     heads_tail: float = field(default=0.0, metadata={"min": 0.0, "max": 1.0})
     """Share of training at the end (of `steps`, or of the time budget) that trains the pose
     heads alone on a frozen extractor: it runs in eval mode (BatchNorm statistics kept) without
-    gradient, so a step skips its backward pass and its update. Where the feature has stopped
-    improving and the heads have not (bench-lm, docs/results.md, eighteenth step), the rest of
-    the budget buys more head steps. 0: off, joint training to the end (the paper)."""
+    gradient, so a step skips the extractor's backward pass and update. Where the feature has
+    stopped improving and the heads have not (bench-lm, docs/results.md, eighteenth step), the
+    rest of the budget buys more head steps; at the end of one schedule they run at its low
+    rates, warm-started (`init_from`, `heads_tail=1`) at a fresh one. 0: off, joint training to
+    the end (the paper)."""
     time_budget_min: float = field(default=0.0, metadata={"min": 0.0})
     """Train for this many minutes of step wall time (kept across resumes) and run the warm-up +
     cosine schedule over that time instead of over `steps` (which stays an upper bound); 0: off.

@@ -78,7 +78,10 @@ def clip_grad_norms(groups: dict[str, list[torch.nn.Parameter]], max_norm: float
 
     Returns ``{"total": ..., name: ...}``: the norm of all gradients and of each group's.
     """
-    norms = {k: torch.nn.utils.get_total_norm([p.grad for p in ps if p.grad is not None])
+    dev = next((p.device for ps in groups.values() for p in ps), torch.device("cpu"))
+    # a group without gradients (the heads in the extractor warm-up, the extractor in the heads
+    # tail) has the norm 0 on the CPU: move every norm to the parameters' device before stacking
+    norms = {k: torch.nn.utils.get_total_norm([p.grad for p in ps if p.grad is not None]).to(dev)
              for k, ps in groups.items()}
     total = torch.linalg.vector_norm(torch.stack(list(norms.values())))
     if max_norm > 0:
@@ -246,6 +249,7 @@ class Trainer:
         cfg.model.extractor.n_objects = len(self.obj_ids)
         torch.manual_seed(cfg.seed)
         self.model = MRPE(cfg.model).to(self.device)
+        self.model.set_compute_device(self.device)  # the extractor alone (warm-up, heads tail) too
         self.net = self.model
         if self.distributed:
             self.net = torch.nn.parallel.DistributedDataParallel(

@@ -1,4 +1,5 @@
-"""Training schedule: the time-budget cosine, the extractor warm-up switch, stopping on budget."""
+"""Training schedule: the time-budget cosine, the extractor warm-up and heads-tail switches,
+stopping on budget."""
 
 import json
 import math
