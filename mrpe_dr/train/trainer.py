@@ -78,7 +78,10 @@ def clip_grad_norms(groups: dict[str, list[torch.nn.Parameter]], max_norm: float
 
     Returns ``{"total": ..., name: ...}``: the norm of all gradients and of each group's.
     """
-    norms = {k: torch.nn.utils.get_total_norm([p.grad for p in ps if p.grad is not None])
+    dev = next((p.device for ps in groups.values() for p in ps), torch.device("cpu"))
+    # a group without gradients (the heads in the extractor warm-up, the extractor in the heads
+    # tail) has the norm 0 on the CPU: move every norm to the parameters' device before stacking
+    norms = {k: torch.nn.utils.get_total_norm([p.grad for p in ps if p.grad is not None]).to(dev)
              for k, ps in groups.items()}
     total = torch.linalg.vector_norm(torch.stack(list(norms.values())))
     if max_norm > 0:
@@ -119,6 +122,19 @@ def freeze_batchnorm(model: torch.nn.Module) -> int:
     for m in bns:
         m.eval()
     return len(bns)
+
+
+@contextmanager
+def eval_mode(module: torch.nn.Module):
+    """Within the block ``module`` is in eval mode; after it, every submodule has the mode it
+    had before (``module.train()`` would undo a :func:`freeze_batchnorm`)."""
+    modes = [(m, m.training) for m in module.modules()]
+    module.eval()
+    try:
+        yield module
+    finally:
+        for m, mode in modes:
+            m.training = mode
 
 
 class _Timer:
@@ -233,6 +249,7 @@ class Trainer:
         cfg.model.extractor.n_objects = len(self.obj_ids)
         torch.manual_seed(cfg.seed)
         self.model = MRPE(cfg.model).to(self.device)
+        self.model.set_compute_device(self.device)  # the extractor alone (warm-up, heads tail) too
         self.net = self.model
         if self.distributed:
             self.net = torch.nn.parallel.DistributedDataParallel(
@@ -369,18 +386,23 @@ class Trainer:
         gw = self.feature_weights()
         if gw is not None:
             target["G_weight"] = gw.to(dev)
-        warm = self.in_extractor_warmup()
+        warm, heads_only = self.in_extractor_warmup(), self.in_heads_tail()
         if warm:
             ext = self.model.extractor(image, oi)
             loss, parts = self.criterion.features_only(ext, target)
+        elif heads_only:  # the frozen extractor's feature, as at test (eval mode, no gradient)
+            with torch.no_grad(), eval_mode(self.model.extractor):
+                ext = self.model.extractor(image, oi)
+            out = self.model(image, oi, b["K"], self.refs, render_fn=self.render, ext=ext)
+            loss, parts = self.criterion(out, target, sym_R, sym_t)  # L_G, L_E, L_M: logged only
         else:
             out = self.net(image, oi, b["K"], self.refs, render_fn=self.render)
             loss, parts = self.criterion(out, target, sym_R, sym_t)
         with self.timer.scope("backward"):
             self.opt.zero_grad(set_to_none=True)
             loss.backward()
-            if warm and self.distributed:  # the extractor ran outside DDP: average by hand
-                for p in self.model.extractor.parameters():
+            if (warm or heads_only) and self.distributed:  # ran outside DDP: average by hand
+                for p in self.param_parts["extractor" if warm else "heads"]:
                     if p.grad is not None:
                         dist.all_reduce(p.grad)
                         p.grad /= self.world
@@ -441,6 +463,12 @@ class Trainer:
     def in_extractor_warmup(self) -> bool:
         """Whether this step trains the extractor alone (``optim.extractor_warmup``)."""
         return self.progress() < self.cfg.optim.extractor_warmup
+
+    def in_heads_tail(self) -> bool:
+        """Whether this step trains the pose heads alone on the frozen extractor
+        (``optim.heads_tail``)."""
+        h = self.cfg.optim.heads_tail
+        return h > 0 and self.progress() >= 1.0 - h
 
     def finished(self) -> bool:
         """``steps`` reached, or the time budget spent."""
