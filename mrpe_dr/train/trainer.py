@@ -364,7 +364,12 @@ class Trainer:
             raise ConfigError(f"key 'init_from': {path} does not fit model: {str(e)[:400]}") from None
 
     # -- one step ----------------------------------------------------------------------------
-    def train_step(self, batch: dict) -> dict:
+    def batch_target(self, batch: dict, occlusion: bool) -> tuple[dict, torch.Tensor, dict,
+                                                                 torch.Tensor, torch.Tensor]:
+        """A batch of crops on the device and what its losses compare against:
+        ``(b, image, target, sym_R, sym_t)``. The feature target is rendered by Mitsuba at the
+        (canonical, with ``loss.sym_canonical``) ground-truth pose; ``occlusion``: paste the
+        occluders of this step (``aug.occlusion``) into ``image`` and the modal mask."""
         cfg, dev = self.cfg, self.device
         b = {k: v.to(dev) for k, v in batch.items()}
         oi = b["obj_index"]
@@ -375,7 +380,7 @@ class Trainer:
         gt = self.render(b["obj_id"], R_g, t_g, b["K"], FEATURE_SIZE, FEATURE_SIZE)
         modal = b["mask_visib"] * gt["mask"]
         image = b["image"]
-        if cfg.aug.occlusion:
+        if occlusion:
             g = occlusion_generator(cfg.seed, self.step, self.world, self.rank)
             image, modal, _ = occlusion_paste(image.cpu(), b["mask_visib_in"].cpu(), modal.cpu(), g,
                                               prob=cfg.aug.occlusion_prob)
@@ -386,6 +391,26 @@ class Trainer:
         gw = self.feature_weights()
         if gw is not None:
             target["G_weight"] = gw.to(dev)
+        return b, image, target, sym_R, sym_t
+
+    def batch_losses(self, batch: dict) -> dict:
+        """The loss parts of a training step on ``batch`` (as logged: ``total``, ``L_G``,
+        ``pose_candidates``, .., the per-frequency ``L_G_f*``), without gradient, update or
+        occlusion paste, the whole network with ``n_iters_train`` refinement iterations and in
+        the mode it is in (``model.eval()``: BatchNorm's running statistics, as at test). For the
+        loss on held-out crops beside the training loss (:mod:`mrpe_dr.eval.losses`)."""
+        with torch.no_grad():
+            b, image, target, sym_R, sym_t = self.batch_target(batch, occlusion=False)
+            out = self.model(image, b["obj_index"], b["K"], self.refs, render_fn=self.render,
+                             n_iters=self.cfg.model.n_iters_train)
+            loss, parts = self.criterion(out, target, sym_R, sym_t)
+        parts.update(self.frequency_parts(out, target))
+        return parts
+
+    def train_step(self, batch: dict) -> dict:
+        cfg = self.cfg
+        b, image, target, sym_R, sym_t = self.batch_target(batch, occlusion=cfg.aug.occlusion)
+        oi = b["obj_index"]
         warm, heads_only = self.in_extractor_warmup(), self.in_heads_tail()
         if warm:
             ext = self.model.extractor(image, oi)
