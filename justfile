@@ -106,3 +106,7 @@ eval-features *ARGS:
 # does the refinement refine? pose error per stage and the refinement head's answer to known errors: just eval-refine --checkpoint CKPT --dataset DIR
 eval-refine *ARGS:
     {{python}} -m mrpe_dr.eval.refine {{ARGS}}
+
+# over- or under-fitting? the training losses on training and on held-out crops, per object: just eval-losses --checkpoint CKPT
+eval-losses *ARGS:
+    {{python}} -m mrpe_dr.eval.losses {{ARGS}}
