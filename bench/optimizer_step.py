@@ -27,7 +27,7 @@ from mrpe_dr.config import load_config  # noqa: E402
 from mrpe_dr.model.mrpe import MRPE  # noqa: E402
 from mrpe_dr.runs import cpu_name  # noqa: E402
 from mrpe_dr.train import TrainConfig  # noqa: E402
-from mrpe_dr.train.trainer import set_adamw_fused  # noqa: E402
+from mrpe_dr.train.optim import set_adamw_fused  # noqa: E402
 
 
 def main(argv=None) -> int:

@@ -27,8 +27,9 @@ DistributedDataParallel (gloo on CPU, nccl on CUDA); each rank takes its own sli
 global batch and renders its own F_m; rank 0 writes logs and checkpoints.
 
 Modules: ``config`` (the configs), ``schedule`` (data order, learning rate and augmentation
-seeds as functions of the step), ``trainer`` (:class:`Trainer`), ``log`` (``log.jsonl`` and
-``loss.png``); this one has the command line (:func:`main`).
+seeds as functions of the step), ``trainer`` (:class:`Trainer`), ``optim`` (AdamW's groups,
+fused kernel, gradient clipping), ``modes`` (frozen BatchNorm, a part in eval mode), ``log``
+(``log.jsonl`` and ``loss.png``); this one has the command line (:func:`main`).
 """
 
 from __future__ import annotations

@@ -6,7 +6,7 @@ from __future__ import annotations
 import torch
 
 from mrpe_dr.model.extractor import ExtractorConfig, FeatureExtractor
-from mrpe_dr.train.trainer import freeze_batchnorm
+from mrpe_dr.train.modes import freeze_batchnorm
 
 
 def test_freeze_batchnorm_keeps_statistics_and_trains_weights():

@@ -8,7 +8,7 @@ import torch
 
 ADAM = importlib.import_module("torch.optim.adam")  # where AdamW's kernels are chosen
 
-from mrpe_dr.train.trainer import set_adamw_fused
+from mrpe_dr.train.optim import set_adamw_fused
 
 
 def _params(seed: int = 0) -> list[torch.nn.Parameter]:

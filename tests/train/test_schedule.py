@@ -81,7 +81,7 @@ def test_heads_tail_trains_only_the_heads(tiny_ds, tiny_refs, tmp_path):
 
 
 def test_eval_mode_restores_each_submodules_mode():
-    from mrpe_dr.train.trainer import eval_mode, freeze_batchnorm
+    from mrpe_dr.train.modes import eval_mode, freeze_batchnorm
 
     net = torch.nn.Sequential(torch.nn.Conv2d(1, 2, 1), torch.nn.BatchNorm2d(2))
     net.train()

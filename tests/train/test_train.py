@@ -235,7 +235,7 @@ def _grads(*values):
 
 @pytest.mark.parametrize("per_group", [False, True])
 def test_clip_grad_norms_by_hand(per_group):
-    from mrpe_dr.train.trainer import clip_grad_norms
+    from mrpe_dr.train.optim import clip_grad_norms
 
     # group a: (3, 4), norm 5; group b: (0, 12), norm 12; together 13
     a, b = _grads([3.0, 4.0]), _grads([0.0, 12.0])
@@ -250,7 +250,7 @@ def test_clip_grad_norms_by_hand(per_group):
 
 
 def test_clip_grad_norms_joint_equals_torch_and_measures_without_a_limit():
-    from mrpe_dr.train.trainer import clip_grad_norms
+    from mrpe_dr.train.optim import clip_grad_norms
 
     g = torch.Generator().manual_seed(0)
     vals = [torch.randn(5, generator=g).tolist() for _ in range(4)]
@@ -268,7 +268,7 @@ def test_clip_grad_norms_joint_equals_torch_and_measures_without_a_limit():
 
 
 def test_optimizer_groups_by_hand():
-    from mrpe_dr.train.trainer import optimizer_groups
+    from mrpe_dr.train.optim import optimizer_groups
 
     a, b = [torch.nn.Parameter(torch.zeros(2))], [torch.nn.Parameter(torch.zeros(3))]
     one = optimizer_groups({"extractor": a, "heads": b}, 1e-3)
