@@ -324,7 +324,7 @@ class Trainer:
             b, image, target, sym_R, sym_t = self.batch_target(batch, occlusion=False)
             out = self.model(image, b["obj_index"], b["K"], self.refs, render_fn=self.render,
                              n_iters=self.cfg.model.n_iters_train)
-            loss, parts = self.criterion(out, target, sym_R, sym_t)
+            _, parts = self.criterion(out, target, sym_R, sym_t)
         parts.update(self.frequency_parts(out, target))
         return parts
 
